@@ -1,0 +1,1 @@
+"""Datasets: the PointNetVLAD benchmark layout and protocol, the synthetic city, own LiDAR."""

@@ -1,0 +1,156 @@
+"""Subcommands of this stage (see transloc3d.cli): prepare, synth, prepare-sequence.
+
+Top-level imports stay light so that `transloc3d --help` is fast; the work is imported inside
+the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    """Add this stage's subcommands to the `transloc3d` parser."""
+    p = subparsers.add_parser(
+        "prepare",
+        help="validate a benchmark and build its training tuples and test sets",
+        description="Validate every dataset under ROOT (oxford/, inhouse_datasets/, or a folder "
+        "with a protocol.json), build and cache the training tuples and test sets, write the "
+        "classic PointNetVLAD pickles, and print counts per run and per split.",
+    )
+    p.add_argument("--root", required=True, type=Path, help="benchmark root folder")
+    p.add_argument("--cache-dir", type=Path, help="cache folder (default ROOT/.transloc3d_cache)")
+    p.add_argument("--pickles", type=Path, help="folder for the classic pickles (default ROOT)")
+    p.add_argument("--no-pickles", action="store_true", help="do not write the classic pickles")
+    p.add_argument("--quick", action="store_true", help="check .bin sizes only, not contents")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="share of validation runs")
+    p.set_defaults(func=_cmd_prepare)
+
+    s = subparsers.add_parser(
+        "synth",
+        help="generate the synthetic LiDAR city benchmark",
+        description="Write a synthetic benchmark in the PointNetVLAD layout under OUT/synthetic/.",
+    )
+    s.add_argument("--out", required=True, type=Path, help="benchmark root to write into")
+    s.add_argument("--preset", default="small", choices=("mini", "small", "full"))
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--sensor", choices=("pushbroom", "rotating"), help="override the preset")
+    s.add_argument("--workers", type=int, default=0, help="processes (default: CPU count)")
+    s.add_argument("--preview", type=Path, help="also draw the map and a few submaps to this PNG")
+    s.set_defaults(func=_cmd_synth)
+
+    q = subparsers.add_parser(
+        "prepare-sequence",
+        help="turn a KITTI / PCD / PLY sequence into benchmark submaps",
+        description="Cut a LiDAR sequence into submaps in the benchmark format "
+        "(OUT/<dataset>/<run>/<folder>/<timestamp>.bin + positions CSV).",
+    )
+    q.add_argument("--format", required=True, choices=("kitti", "pcd", "ply"))
+    q.add_argument("--scans", required=True, type=Path, help="folder of scans (KITTI: velodyne/)")
+    q.add_argument("--poses", required=True, type=Path, help="poses file (KITTI poses.txt)")
+    q.add_argument("--calib", type=Path, help="KITTI calib.txt (Tr: velodyne -> camera)")
+    q.add_argument("--times", type=Path, help="KITTI times.txt (seconds) for the timestamps")
+    q.add_argument("--out", required=True, type=Path, help="benchmark root to write into")
+    q.add_argument("--dataset", default="sequences")
+    q.add_argument("--run", required=True, help="run name (one folder per sequence)")
+    q.add_argument("--window", type=float, default=20.0, help="trajectory metres per submap")
+    q.add_argument("--spacing", type=float, default=10.0, help="metres between submaps")
+    q.add_argument("--single-scan", action="store_true", help="one scan per submap, no windows")
+    q.add_argument("--crop", type=float, default=25.0, help="half-size of the horizontal box, m")
+    q.add_argument("--ground", type=float, default=0.3, help="ground removal threshold, m")
+    q.add_argument("--seed", type=int, default=0)
+    q.set_defaults(func=_cmd_prepare_sequence)
+
+
+def _print_table(rows: list[tuple], header: tuple) -> None:
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows, strict=True)]
+    for row in (header, *rows):
+        print("  " + "  ".join(str(x).rjust(w) for x, w in zip(row, widths, strict=True)))
+
+
+def _cmd_prepare(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from transloc3d.data import protocol as P
+    from transloc3d.data.benchmark import load_benchmark, validate_bins
+
+    root = args.root
+    training, tests = P.settings_for_root(root)
+    if not training and not tests:
+        raise FileNotFoundError(
+            f"{root}: no oxford/, inhouse_datasets/ or dataset folder with a protocol.json"
+        )
+    datasets = sorted(
+        {s.dataset for t in training for s in t.sources} | {t.dataset for t in tests}
+    )
+    for ds in datasets:
+        bench = load_benchmark(root, ds)
+        if not args.quick:
+            n = validate_bins(bench, progress=True)
+            print(f"{ds}: {len(bench.runs)} runs, {n} submaps valid")
+        rows = [(r.name, len(r.train), len(r.test)) for r in bench.runs]
+        _print_table(rows, ("run", bench.layout.train.folder, bench.layout.test.folder))
+    pickles = None if args.no_pickles else (args.pickles or root)
+    for setting in training:
+        tuples = P.build_training_tuples(root, setting, cache_dir=args.cache_dir)
+        n_pos = np.array([len(p) for p in tuples.positives])
+        print(
+            f"training {setting.name}: {len(tuples)} submaps from {len(tuples.run_names)} runs, "
+            f"positives < {setting.positive_radius:g} m: mean {n_pos.mean() if len(n_pos) else 0:.1f}"
+            f", {int((n_pos == 0).sum())} without any"
+        )
+        for split in ("train", "val") if len(tuples.run_names) > 1 else ():
+            part = P.build_training_tuples(
+                root, setting, split=split, val_fraction=args.val_fraction, cache_dir=args.cache_dir
+            )
+            print(f"  split {split}: {len(part)} submaps, runs {', '.join(part.run_names)}")
+        if pickles:
+            path = Path(pickles) / f"training_queries_{setting.name}.pickle"
+            P.write_classic_training_pickle(path, tuples)
+            print(f"  wrote {path}")
+    for setting in tests:
+        sets = P.build_test_sets(root, setting, cache_dir=args.cache_dir)
+        rows = [
+            (name, len(sets.db_files[i]), len(sets.query_indices[i]))
+            for i, name in enumerate(sets.run_names)
+        ]
+        print(f"test {setting.name}: {len(rows)} runs, {len(sets.pairs())} (database, query) pairs")
+        _print_table(rows, ("run", "database", "queries"))
+        if pickles:
+            for path in P.write_classic_eval_pickles(pickles, sets):
+                print(f"  wrote {path}")
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from transloc3d.data.synth.generate import generate, preset_config
+
+    cfg = preset_config(args.preset, seed=args.seed, sensor=args.sensor)
+    result = generate(cfg, args.out, workers=args.workers or None, progress=True)
+    print(result.summary())
+    if args.preview:
+        from transloc3d.data.synth.preview import draw_preview
+
+        draw_preview(args.out, args.preview)
+        print(f"preview: {args.preview}")
+    return 0
+
+
+def _cmd_prepare_sequence(args: argparse.Namespace) -> int:
+    from transloc3d.data.sequences import SequenceConfig, prepare_sequence
+
+    cfg = SequenceConfig(
+        window=args.window,
+        spacing=args.spacing,
+        single_scan=args.single_scan,
+        crop=args.crop,
+        ground=args.ground,
+        seed=args.seed,
+    )
+    result = prepare_sequence(
+        args.format, args.scans, args.poses, args.out, args.dataset, args.run, cfg,
+        calib=args.calib, times=args.times,
+    )  # fmt: skip
+    print(result)
+    return 0

@@ -1,0 +1,7 @@
+"""Subcommands of this stage (see transloc3d.cli)."""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    """Add this stage's subcommands to the `transloc3d` parser."""

@@ -1,0 +1,1 @@
+"""Reusable network blocks (ECA, external attention, NetVLAD, GeM), independent of any model."""

@@ -1,0 +1,172 @@
+"""Layers on :class:`SparseTensor`: convolutions plus thin wrappers of dense feature layers.
+
+Normalisation, activations and linear layers act on the (N, C) feature rows only, so they wrap
+``torch.nn`` layers and keep the coordinates (and their cached kernel maps) untouched.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from transloc3d.sparse import kernel_map as km
+from transloc3d.sparse.functional import sparse_conv
+from transloc3d.sparse.tensor import SparseTensor
+
+
+class SparseConv3d(nn.Module):
+    """3D convolution on sparse voxels with MinkowskiEngine semantics.
+
+    * stride 1: the output lives on the input's voxels; odd kernels are centred there.
+    * stride s > 1: the output voxels are ``floor(c / (s * in_stride)) * s * in_stride`` at tensor
+      stride ``s * in_stride``; kernel 2 / stride 2 is the non-overlapping 2^3 block convolution.
+
+    ``weight`` has shape (kernel_volume, in_channels, out_channels); row k applies to the input
+    voxel at ``out + kernel_offsets()[k] * dilation * in_stride``.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        stride: int = 1,
+        dilation: int = 1,
+        bias: bool = False,
+    ):
+        super().__init__()
+        for name, v in (("kernel_size", kernel_size), ("stride", stride), ("dilation", dilation)):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.kernel_size = kernel_size
+        self.stride = stride
+        self.dilation = dilation
+        self.kernel_volume = kernel_size**3
+        self.weight = nn.Parameter(torch.empty(self.kernel_volume, in_channels, out_channels))
+        self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # He-uniform over the fan-in of the whole kernel (gain of ReLU).
+        fan_in = self.in_channels * self.kernel_volume
+        bound = 1.0 / math.sqrt(fan_in)
+        nn.init.uniform_(self.weight, -math.sqrt(6.0) * bound, math.sqrt(6.0) * bound)
+        if self.bias is not None:
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def kernel_offsets(self) -> torch.Tensor:
+        """(kernel_volume, 3) integer offsets, in input-voxel units before dilation, in the order
+        of ``weight``'s first dimension."""
+        return km.kernel_offsets(self.kernel_size)
+
+    def kernel_map(self, x: SparseTensor):
+        """Output coordinate set and kernel map for input ``x`` (cached on its voxels)."""
+        if self.stride == 1:
+            return x.cset, km.submanifold_map(x.cset, self.kernel_size, self.dilation)
+        return km.strided_map(x.cset, self.kernel_size, self.stride, self.dilation)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if not isinstance(x, SparseTensor):
+            raise TypeError(f"{type(self).__name__} expects a SparseTensor, got {type(x).__name__}")
+        if x.num_channels != self.in_channels:
+            raise ValueError(
+                f"{type(self).__name__}: input has {x.num_channels} channels, "
+                f"expected {self.in_channels}"
+            )
+        out_set, kmap = self.kernel_map(x)
+        y = sparse_conv(x.feats, self.weight, kmap)
+        if self.bias is not None:
+            y = y + self.bias
+        return SparseTensor(out_set, y)
+
+    def extra_repr(self) -> str:
+        return (
+            f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+            f"stride={self.stride}, dilation={self.dilation}, bias={self.bias is not None}"
+        )
+
+
+class SparseConvTranspose3d(SparseConv3d):
+    """Transposed convolution back onto a finer coordinate set (MinkowskiEngine's
+    ``MinkowskiConvolutionTranspose``): by default the set the input was downsampled from.
+
+    Output voxel f receives ``x[p] @ W[k]`` from every input voxel p with
+    ``f = p + kernel_offsets()[k] * dilation * out_stride``.
+    """
+
+    def __init__(self, in_channels, out_channels, kernel_size, stride=2, dilation=1, bias=False):
+        if stride < 2:
+            raise ValueError("SparseConvTranspose3d needs stride >= 2")
+        super().__init__(in_channels, out_channels, kernel_size, stride, dilation, bias)
+
+    def forward(self, x: SparseTensor, out_coords: SparseTensor | None = None) -> SparseTensor:
+        if x.num_channels != self.in_channels:
+            raise ValueError(
+                f"{type(self).__name__}: input has {x.num_channels} channels, "
+                f"expected {self.in_channels}"
+            )
+        fine = out_coords.cset if out_coords is not None else x.cset.parent
+        if fine is None:
+            raise ValueError("no finer coordinate set known: pass out_coords")
+        if fine.stride * self.stride != x.stride:
+            raise ValueError(
+                f"output stride {fine.stride} x {self.stride} does not match input stride {x.stride}"
+            )
+        kmap = km.transposed_map(x.cset, fine, self.kernel_size, self.stride, self.dilation)
+        y = sparse_conv(x.feats, self.weight, kmap)
+        if self.bias is not None:
+            y = y + self.bias
+        return SparseTensor(fine, y)
+
+
+class _FeatureWrapper(nn.Module):
+    """Apply a dense (N, C) -> (N, C') layer to the features of a SparseTensor."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace(self.module(x.feats))
+
+
+class BatchNorm(_FeatureWrapper):
+    """BatchNorm over all voxels of the batch (MinkowskiBatchNorm); eval mode uses the running
+    statistics, so a cloud's output does not depend on its batch-mates."""
+
+    def __init__(self, num_features: int, eps: float = 1e-5, momentum: float = 0.1):
+        super().__init__(nn.BatchNorm1d(num_features, eps=eps, momentum=momentum))
+
+
+class ReLU(_FeatureWrapper):
+    def __init__(self, inplace: bool = False):
+        super().__init__(nn.ReLU(inplace=inplace))
+
+
+class Linear(_FeatureWrapper):
+    """Per-voxel linear layer (a 1^3 convolution without the kernel map)."""
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True):
+        super().__init__(nn.Linear(in_features, out_features, bias=bias))
+
+
+def conv_bn_relu(
+    in_channels: int,
+    out_channels: int,
+    kernel_size: int,
+    stride: int = 1,
+    dilation: int = 1,
+    relu: bool = True,
+) -> nn.Sequential:
+    """The conv -> BN (-> ReLU) unit that the networks stack."""
+    layers: list[nn.Module] = [
+        SparseConv3d(in_channels, out_channels, kernel_size, stride, dilation),
+        BatchNorm(out_channels),
+    ]
+    if relu:
+        layers.append(ReLU(inplace=True))
+    return nn.Sequential(*layers)

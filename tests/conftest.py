@@ -1,0 +1,20 @@
+"""Shared fixtures: real LiDAR submaps when the shared data folder is present."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REAL_SUBMAPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_submaps"
+
+
+@pytest.fixture(scope="session")
+def real_clouds() -> list[torch.Tensor]:
+    """The real submaps of ../shared/data/real_submaps (skipped where they are absent)."""
+    files = sorted(REAL_SUBMAPS.glob("*.bin"))
+    if not files:
+        pytest.skip(f"no real submaps under {REAL_SUBMAPS}")
+    return [torch.from_numpy(np.fromfile(f, dtype=np.float64).reshape(-1, 3)) for f in files]

@@ -1,0 +1,116 @@
+"""SparseConv3d against torch's dense conv3d on the same voxels: outputs and gradients."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tests.sparse.helpers import dense_conv, dense_conv_transpose, random_batch
+from transloc3d.sparse import SparseConv3d, SparseConvTranspose3d, SparseTensor
+from transloc3d.sparse import kernel_map as km
+
+CASES = [
+    (k, s, d)
+    for k in (1, 2, 3, 5)
+    for s in (1, 2)
+    for d in (1, 2)
+    if not (k == 1 and d == 2)  # a 1^3 kernel has no dilation
+]
+
+
+@pytest.mark.parametrize("in_stride", [1, 2])
+@pytest.mark.parametrize("k,s,d", CASES)
+def test_conv_matches_dense(k, s, d, in_stride):
+    torch.manual_seed(k * 100 + s * 10 + d)
+    x = random_batch(seed=k + s + d, stride=in_stride)
+    conv = SparseConv3d(3, 4, k, stride=s, dilation=d).double()
+    feats = x.feats.clone().requires_grad_(True)
+    y = conv(x.replace(feats))
+    assert y.stride == in_stride * s
+    if s == 1:
+        assert torch.equal(y.coords, x.coords)
+    else:
+        expect = torch.div(x.coords[:, 1:], in_stride * s, rounding_mode="floor") * in_stride * s
+        got = {tuple(r) for r in y.coords.tolist()}
+        want = {(int(b), *map(int, c)) for b, c in zip(x.coords[:, 0], expect)}
+        assert got == want
+
+    w_dense = conv.weight.detach().clone().requires_grad_(True)
+    f_dense = x.feats.clone().requires_grad_(True)
+    ref = dense_conv(x.replace(f_dense), w_dense, k, s, d, y.coords)
+    torch.testing.assert_close(y.feats, ref, rtol=1e-6, atol=1e-6)
+
+    probe = torch.randn_like(ref)
+    (y.feats * probe).sum().backward()
+    (ref * probe).sum().backward()
+    torch.testing.assert_close(feats.grad, f_dense.grad, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(conv.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("k,d", [(2, 1), (3, 1), (2, 2)])
+def test_transposed_conv_matches_dense(k, d):
+    torch.manual_seed(k + d)
+    x = random_batch(seed=11 * k + d)
+    down = SparseConv3d(3, 3, 2, stride=2).double()
+    coarse = down(x)
+    up = SparseConvTranspose3d(3, 5, k, stride=2, dilation=d).double()
+    feats = coarse.feats.detach().clone().requires_grad_(True)
+    y = up(coarse.replace(feats))
+    assert torch.equal(y.coords, x.coords) and y.stride == 1
+    w_dense = up.weight.detach().clone().requires_grad_(True)
+    f_dense = coarse.feats.detach().clone().requires_grad_(True)
+    ref = dense_conv_transpose(coarse.replace(f_dense), w_dense, k, 2, d, x.cset)
+    torch.testing.assert_close(y.feats, ref, rtol=1e-6, atol=1e-6)
+    probe = torch.randn_like(ref)
+    (y.feats * probe).sum().backward()
+    (ref * probe).sum().backward()
+    torch.testing.assert_close(feats.grad, f_dense.grad, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(up.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)
+
+
+def test_kernel_offsets_order_and_weight_shape():
+    conv = SparseConv3d(2, 3, 3)
+    offs = conv.kernel_offsets()
+    assert conv.weight.shape == (27, 2, 3)
+    assert offs.shape == (27, 3)
+    assert offs[0].tolist() == [-1, -1, -1] and offs[1].tolist() == [-1, -1, 0]
+    assert offs[13].tolist() == [0, 0, 0] and offs[26].tolist() == [1, 1, 1]
+    assert SparseConv3d(1, 1, 2, stride=2).kernel_offsets().tolist()[1] == [0, 0, 1]
+
+
+@pytest.mark.parametrize("k,s,d", [(3, 1, 1), (5, 1, 2), (3, 2, 1), (2, 1, 1)])
+def test_grid_and_search_builders_agree(k, s, d):
+    x = random_batch(seed=5, sizes=(60, 30, 1))
+    cset = x.cset
+    dst = cset if s == 1 else cset.downsample(s)[0]
+    a = km.build_grid(cset, dst, k, d, cset.stride)
+    b = km.build_search(cset, dst, k, d, d * cset.stride)
+
+    def pairs(m):
+        out = set()
+        for w, i, o in m.groups():
+            out |= {(w, int(p), int(q)) for p, q in zip(i, o)}
+        return out
+
+    assert a is not None and pairs(a) == pairs(b)
+
+
+def test_one_voxel_cloud_alone():
+    x = SparseTensor(torch.tensor([[0, 5, -3, 2]], dtype=torch.int32), torch.randn(1, 2).double())
+    conv = SparseConv3d(2, 2, 5).double()
+    y = conv(x)
+    torch.testing.assert_close(y.feats, x.feats @ conv.weight[62])
+
+
+def test_kernel_map_built_once_per_coordinate_set():
+    x = random_batch(seed=3).to(torch.float32)
+    convs = [SparseConv3d(3, 3, 3) for _ in range(5)]
+    ys = [c(x) for c in convs]
+    maps = {id(km.submanifold_map(x.cset, 3, 1))}
+    assert len(maps) == 1
+    assert all(y.cset is x.cset for y in ys)
+    n_maps = sum(1 for key in x.cset.cache if key[0] == "kmap")
+    assert n_maps == 1
+    # Two strided convs on the same voxels share the output set (needed for transposed convs).
+    a, b = SparseConv3d(3, 3, 2, 2), SparseConv3d(3, 3, 2, 2)
+    assert a(x).cset is b(x).cset
