@@ -43,7 +43,9 @@ def environment_info() -> dict:
         "torch_interop_threads": torch.get_num_interop_threads(),
         "cuda_available": torch.cuda.is_available(),
         "cuda_devices": [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())],
-        "mps_available": bool(getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()),
+        "mps_available": bool(
+            getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
+        ),
         "default_device": "cuda" if torch.cuda.is_available() else "cpu",
         "mkldnn": torch.backends.mkldnn.is_available(),
     }

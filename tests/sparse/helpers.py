@@ -53,11 +53,14 @@ def dense_conv(x: SparseTensor, weight, k, stride, dilation, out_coords) -> torc
 def dense_conv_transpose(x: SparseTensor, weight, k, stride, dilation, fine) -> torch.Tensor:
     """conv_transpose3d oracle of a transposed conv from ``x`` onto the voxels of ``fine``."""
     s_out = fine.stride
-    origin = torch.div(
-        torch.minimum(x.coords[:, 1:].amin(0), fine.coords[:, 1:].amin(0)).to(torch.int64),
-        x.stride,
-        rounding_mode="floor",
-    ) * x.stride
+    origin = (
+        torch.div(
+            torch.minimum(x.coords[:, 1:].amin(0), fine.coords[:, 1:].amin(0)).to(torch.int64),
+            x.stride,
+            rounding_mode="floor",
+        )
+        * x.stride
+    )
     dense, origin = x.to_dense(origin=origin)
     w = weight.permute(1, 2, 0).reshape(weight.shape[1], weight.shape[2], k, k, k)
     pad = (k - 1) // 2 * dilation if k % 2 else 0

@@ -6,7 +6,12 @@ import pytest
 import torch
 
 from tests.sparse.helpers import dense_conv, dense_conv_transpose, random_batch
-from transloc3d.sparse import SparseConv3d, SparseConvTranspose3d, SparseTensor
+from transloc3d.sparse import (
+    SparseConv3d,
+    SparseConvTranspose3d,
+    SparseTensor,
+    sparse_conv,
+)
 from transloc3d.sparse import kernel_map as km
 
 CASES = [
@@ -18,14 +23,16 @@ CASES = [
 ]
 
 
+@pytest.mark.parametrize("method", ["pairs", "columns"])
 @pytest.mark.parametrize("in_stride", [1, 2])
 @pytest.mark.parametrize("k,s,d", CASES)
-def test_conv_matches_dense(k, s, d, in_stride):
+def test_conv_matches_dense(k, s, d, in_stride, method):
     torch.manual_seed(k * 100 + s * 10 + d)
     x = random_batch(seed=k + s + d, stride=in_stride)
     conv = SparseConv3d(3, 4, k, stride=s, dilation=d).double()
     feats = x.feats.clone().requires_grad_(True)
-    y = conv(x.replace(feats))
+    out_set, kmap = conv.kernel_map(x)
+    y = SparseTensor(out_set, sparse_conv(feats, conv.weight, kmap, method=method))
     assert y.stride == in_stride * s
     if s == 1:
         assert torch.equal(y.coords, x.coords)

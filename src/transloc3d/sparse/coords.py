@@ -33,7 +33,9 @@ def check_coords(coords: torch.Tensor, name: str = "coords") -> None:
     if coords.dtype not in (torch.int32, torch.int64, torch.int16):
         raise TypeError(f"{name} must have an integer dtype (int32 or int64), got {coords.dtype}")
     if coords.dim() != 2 or coords.shape[1] != 4:
-        raise ValueError(f"{name} must have shape (N, 4) = (batch, x, y, z), got {tuple(coords.shape)}")
+        raise ValueError(
+            f"{name} must have shape (N, 4) = (batch, x, y, z), got {tuple(coords.shape)}"
+        )
     if coords.shape[0] == 0:
         raise ValueError(f"{name} is empty: a sparse tensor needs at least one voxel")
     b = coords[:, 0]

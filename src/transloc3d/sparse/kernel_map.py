@@ -9,18 +9,21 @@ Two builders give identical maps:
   rows. Every look-up is then an array index, with no search; the tables stay small because only
   occupied columns get a z row. Used whenever they fit in a memory budget.
 * ``search``: binary search of the packed keys (``torch.searchsorted``), for any coordinate range.
+
+Stride-1 odd kernels on one set only look up the offsets before the centre: voxel i sees j
+through offset d exactly when j sees i through -d, so the other half is the same pairs swapped.
 """
 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
 from transloc3d.sparse.coords import CoordinateSet, offset_key, pack_keys
 
-# Above this many int32 entries in the grid builder's tables the search builder is used instead.
+#: Above this many entries in the grid builder's tables the search builder is used instead.
 GRID_BUDGET = 1 << 26
 
 
@@ -41,48 +44,43 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
 class KernelMap:
     """Pairs of a convolution, grouped by kernel offset.
 
-    ``in_rows[ptr[g]:ptr[g+1]]`` feed ``out_rows[ptr[g]:ptr[g+1]]`` through weight row
-    ``weight_index[g]``. ``identity`` is the weight row of an offset whose pairs are exactly
-    (i, i) for every row (the centre of a stride-1 odd kernel); those pairs are not stored, so the
-    convolution can apply one dense GEMM to them.
+    ``pairs`` holds one (weight row, input rows, output rows) triple per non-empty offset; the
+    output rows of a group are distinct. ``identity`` is the weight row of an offset whose pairs
+    are exactly (i, i) for every row (the centre of a stride-1 odd kernel); those pairs are not
+    stored, so the convolution applies one dense GEMM to them.
     """
 
-    in_rows: torch.Tensor
-    out_rows: torch.Tensor
-    ptr: list[int]
-    weight_index: list[int]
+    pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
     n_in: int
     n_out: int
     identity: int | None = None
+    max_group: int = field(init=False)
+
+    def __post_init__(self):
+        self.pairs = [p for p in self.pairs if p[1].numel() > 0]
+        self.max_group = max((p[1].numel() for p in self.pairs), default=0)
 
     @property
     def num_pairs(self) -> int:
         """Number of (input, output) pairs, the identity ones included."""
-        return self.in_rows.numel() + (self.n_out if self.identity is not None else 0)
+        stored = sum(p[1].numel() for p in self.pairs)
+        return stored + (self.n_out if self.identity is not None else 0)
 
     def groups(self):
-        """Yield (weight row, input rows, output rows) per stored group."""
-        for g, w in enumerate(self.weight_index):
-            s, e = self.ptr[g], self.ptr[g + 1]
-            if e > s:
-                yield w, self.in_rows[s:e], self.out_rows[s:e]
+        """Iterate over (weight row, input rows, output rows)."""
+        return iter(self.pairs)
 
     def transposed(self) -> KernelMap:
         """The same pairs with input and output swapped (for transposed convolutions)."""
         return KernelMap(
-            self.out_rows, self.in_rows, self.ptr, self.weight_index, self.n_out, self.n_in,
-            self.identity,
+            [(w, o, i) for w, i, o in self.pairs], self.n_out, self.n_in, self.identity
         )
 
 
-def _from_table(table: torch.Tensor, weight_index: list[int], n_in: int, identity: int | None):
-    """Build a map from a (groups, n_out) table of input rows (-1: no pair)."""
-    mask = table >= 0
-    counts = mask.sum(1).tolist()
-    nz = mask.nonzero()
-    in_rows = table[mask].to(torch.int64)
-    ptr = [0, *itertools.accumulate(counts)]
-    return KernelMap(in_rows, nz[:, 1], ptr, weight_index, n_in, table.shape[1], identity)
+def _pairs_of_row(row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(input rows, output rows) of a look-up row holding an input row or -1 per output."""
+    out = (row >= 0).nonzero().squeeze(1)
+    return row[out].to(torch.int64), out
 
 
 def build_search(
@@ -92,15 +90,18 @@ def build_search(
     dilation: int,
     step: int,
     transposed: bool = False,
+    weight_rows: list[int] | None = None,
 ) -> KernelMap:
     """Map by binary search: output voxel o gathers input voxel o + offset * step (o - ... when
     transposed). ``step`` is the input stride times the dilation, in finest units."""
     offs = kernel_offsets(kernel_size) * step
     if transposed:
         offs = -offs
+    rows = range(offs.shape[0]) if weight_rows is None else weight_rows
     dkeys = pack_keys(dst.coords)
-    table = src.lookup(dkeys[None, :] + offset_key(offs).to(dkeys.device)[:, None])
-    return _from_table(table, list(range(offs.shape[0])), len(src), None)
+    steps = offset_key(offs).tolist()
+    pairs = [(w, *_pairs_of_row(src.lookup(dkeys + steps[w]))) for w in rows]
+    return KernelMap(pairs, len(src), len(dst))
 
 
 def _grid_extent(src: CoordinateSet, dst: CoordinateSet, unit: int, pad: int):
@@ -117,11 +118,13 @@ def build_grid(
     kernel_size: int,
     dilation: int,
     unit: int,
+    weight_rows: list[int] | None = None,
 ) -> KernelMap | None:
     """Map through dense column tables; ``None`` when they would exceed :data:`GRID_BUDGET`.
 
     ``unit`` is the input stride: grids are indexed in input-voxel units, where the kernel's
-    offsets are ``kernel_axis_offsets * dilation``.
+    offsets are ``kernel_axis_offsets * dilation``. ``weight_rows`` restricts the offsets looked
+    up (default: all).
     """
     axis = kernel_axis_offsets(kernel_size)
     pad = max(abs(axis[0]), abs(axis[-1])) * dilation
@@ -149,45 +152,48 @@ def build_grid(
     zgrid[col_id * ez + sz] = src.perm.to(torch.int32)
 
     dcol, dz = grid_pos(dst.coords)
-    axis_t = torch.tensor(axis, dtype=torch.int64, device=dev) * dilation
-    dxy = (axis_t[:, None] * ey + axis_t[None, :]).reshape(-1)  # (k^2,) column steps, x major
-    qcol = column_table[dcol[None, :] + dxy[:, None]]  # (k^2, n_out)
-    start = qcol * ez + dz[None, :]
+    dz = dz - pad
     k = kernel_size
-    table = torch.empty(k, k * k, len(dst), dtype=torch.int32, device=dev)
-    for j, oz in enumerate(axis_t.tolist()):
-        torch.take(zgrid, start + oz, out=table[j])
-    # table[j, xy] holds offset (x, y, z_j); weight rows run x, y slowest and z fastest.
-    weight_index = [xy * k + j for j in range(k) for xy in range(k * k)]
-    return _from_table(table.view(k * k * k, -1), weight_index, len(src), None)
+    wanted = set(range(k**3) if weight_rows is None else weight_rows)
+    pairs = []
+    # One (x, y) column offset at a time keeps every temporary at n_out entries, in cache.
+    for a, ox in enumerate(axis):
+        for b, oy in enumerate(axis):
+            rows = [(a * k + b) * k + c for c in range(k)]
+            if not wanted.intersection(rows):
+                continue
+            start = column_table[dcol + (ox * ey + oy) * dilation].mul_(ez).add_(dz)
+            for c, oz in enumerate(axis):
+                if rows[c] in wanted:
+                    # A view of the z grid shifted by the z offset saves an add per look-up.
+                    row = torch.take(zgrid[pad + oz * dilation :], start)
+                    pairs.append((rows[c], *_pairs_of_row(row)))
+    return KernelMap(pairs, len(src), len(dst))
+
+
+def _map(src, dst, kernel_size, dilation, weight_rows=None) -> KernelMap:
+    kmap = build_grid(src, dst, kernel_size, dilation, src.stride, weight_rows)
+    if kmap is None:
+        kmap = build_search(
+            src, dst, kernel_size, dilation, dilation * src.stride, weight_rows=weight_rows
+        )
+    return kmap
 
 
 def submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> KernelMap:
     """Map of a stride-1 convolution with output on the input's voxels. Cached on ``cset``."""
     key = ("kmap", kernel_size, 1, dilation)
     if key not in cset.cache:
-        kmap = build_grid(cset, cset, kernel_size, dilation, cset.stride)
-        if kmap is None:
-            kmap = build_search(cset, cset, kernel_size, dilation, dilation * cset.stride)
         if kernel_size % 2 == 1:
-            kmap = _split_identity(kmap, kernel_size)
+            kv = kernel_size**3
+            half = _map(cset, cset, kernel_size, dilation, list(range(kv // 2)))
+            # Offset -d has weight row kv-1-k and the same pairs as d, swapped.
+            mirrored = [(kv - 1 - w, o, i) for w, i, o in half.pairs]
+            kmap = KernelMap(half.pairs + mirrored, len(cset), len(cset), identity=kv // 2)
+        else:
+            kmap = _map(cset, cset, kernel_size, dilation)
         cset.cache[key] = kmap
     return cset.cache[key]
-
-
-def _split_identity(kmap: KernelMap, kernel_size: int) -> KernelMap:
-    """Drop the centre offset's (i, i) pairs and mark it as identity."""
-    centre = (kernel_size**3) // 2
-    g = kmap.weight_index.index(centre)
-    s, e = kmap.ptr[g], kmap.ptr[g + 1]
-    keep = torch.ones(kmap.in_rows.numel(), dtype=torch.bool, device=kmap.in_rows.device)
-    keep[s:e] = False
-    ptr = list(kmap.ptr)
-    ptr = ptr[: g + 1] + [p - (e - s) for p in ptr[g + 1 :]]
-    weight_index = list(kmap.weight_index)
-    return KernelMap(
-        kmap.in_rows[keep], kmap.out_rows[keep], ptr, weight_index, kmap.n_in, kmap.n_out, centre
-    )
 
 
 def strided_map(
@@ -200,9 +206,7 @@ def strided_map(
         if kernel_size == stride and dilation == 1:
             kmap = _block_map(cset, out, parent_row, kernel_size)
         else:
-            kmap = build_grid(cset, out, kernel_size, dilation, cset.stride)
-            if kmap is None:
-                kmap = build_search(cset, out, kernel_size, dilation, dilation * cset.stride)
+            kmap = _map(cset, out, kernel_size, dilation)
         cset.cache[key] = (out, kmap)
     return cset.cache[key]
 
@@ -218,8 +222,9 @@ def _block_map(src: CoordinateSet, dst: CoordinateSet, parent_row: torch.Tensor,
     gid = (rel[:, 0] * k + rel[:, 1]) * k + rel[:, 2]
     order = torch.argsort(gid, stable=True)
     counts = torch.bincount(gid, minlength=k**3).tolist()
-    ptr = [0, *itertools.accumulate(counts)]
-    return KernelMap(order, parent_row[order], ptr, list(range(k**3)), len(src), len(dst))
+    ins = torch.split(order, counts)
+    pairs = [(w, i, parent_row[i]) for w, i in enumerate(ins)]
+    return KernelMap(pairs, len(src), len(dst))
 
 
 def transposed_map(

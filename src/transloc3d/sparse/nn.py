@@ -114,7 +114,8 @@ class SparseConvTranspose3d(SparseConv3d):
             raise ValueError("no finer coordinate set known: pass out_coords")
         if fine.stride * self.stride != x.stride:
             raise ValueError(
-                f"output stride {fine.stride} x {self.stride} does not match input stride {x.stride}"
+                f"output stride {fine.stride} x {self.stride} does not match "
+                f"input stride {x.stride}"
             )
         kmap = km.transposed_map(x.cset, fine, self.kernel_size, self.stride, self.dilation)
         y = sparse_conv(x.feats, self.weight, kmap)

@@ -1,0 +1,129 @@
+"""Shared pieces of the benchmark scripts: real submaps, timing, peak memory, GEMM peak, JSON."""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REAL_SUBMAPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_submaps"
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def load_real_submaps(folder: Path = REAL_SUBMAPS) -> list[torch.Tensor]:
+    """The benchmark's real LiDAR submaps: float64 4096 x 3 .bin files."""
+    files = sorted(Path(folder).glob("*.bin"))
+    if not files:
+        raise FileNotFoundError(f"no .bin submaps under {folder}")
+    return [torch.from_numpy(np.fromfile(f, dtype=np.float64).reshape(-1, 3)) for f in files]
+
+
+def batch_of(clouds: list[torch.Tensor], n: int) -> list[torch.Tensor]:
+    """``n`` clouds, cycling through the real ones."""
+    return [clouds[i % len(clouds)].float() for i in range(n)]
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timeit(fn: Callable[[], object], device: torch.device, reps: int, warmup: int = 1) -> float:
+    """Median wall time of ``fn`` in seconds."""
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _rss_peak_kib() -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _rss_now_kib() -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | None:
+    """Peak memory that one call of ``fn`` adds: CUDA allocator peak on GPU; on Linux CPUs the
+    resident-set high-water mark (reset through /proc/self/clear_refs) above the RSS before."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        before = torch.cuda.memory_allocated(device)
+        fn()
+        torch.cuda.synchronize(device)
+        return (torch.cuda.max_memory_allocated(device) - before) / 2**20
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return None
+    before = _rss_now_kib()
+    fn()
+    peak = _rss_peak_kib()
+    if before is None or peak is None:
+        return None
+    return max(peak - before, 0) / 1024
+
+
+def gemm_peak_gflops(device: torch.device, n: int = 4096, reps: int = 5) -> float:
+    """fp32 GEMM throughput of this machine, in GFLOP/s: the best of ``reps`` n^3 matmuls."""
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    c = torch.empty(n, n, device=device)
+    torch.mm(a, b, out=c)
+    sync(device)
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        torch.mm(a, b, out=c)
+        sync(device)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
+
+
+def environment(device: torch.device) -> dict:
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "device": str(device),
+        "device_name": torch.cuda.get_device_name(device)
+        if device.type == "cuda"
+        else platform.processor() or platform.machine(),
+        "platform": platform.platform(),
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+
+
+def write_json(path: Path, payload: dict) -> None:
+    from transloc3d.utils.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(payload, indent=2) + "\n")
+    print(f"wrote {path}")

@@ -1,0 +1,202 @@
+"""Benchmark of the sparse convolution engine on real LiDAR submaps, against spconv.
+
+    python benchmarks/sparse_conv.py [--quick] [--device cpu|cuda] [--out FILE]
+
+For batches of 1, 8 and 32 real submaps voxelised at 0.01 it times the stem's own convolutions
+(conv0: k5 stride 1, 1 -> 64; conv1: k2 stride 2, 64 -> 64) and the 64 -> 64 k3 and k5 stride-1
+convolutions on the stem's stride-2 voxels: kernel-map build, forward (map included, and with the
+map cached), forward + backward, peak memory, achieved GFLOP/s on the pairs computed against the
+fp32 GEMM peak measured in the same run, and spconv's forward time (its kernel map included)
+in the same run. Results go to benchmarks/results/sparse_conv[_DEVICE].json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import (  # noqa: E402
+    RESULTS,
+    batch_of,
+    environment,
+    gemm_peak_gflops,
+    load_real_submaps,
+    peak_memory_mib,
+    timeit,
+    write_json,
+)
+
+from transloc3d.sparse import SparseConv3d, SparseTensor, collate  # noqa: E402
+
+try:
+    import spconv.pytorch as spconv
+except ImportError:  # the comparison is optional: spconv is a test extra
+    spconv = None
+
+LAYERS = {
+    # name: (kernel, stride, in channels, runs on the stem's stride-2 voxels)
+    "conv0_k5_s1_1to64": (5, 1, 1, False),
+    "conv1_k2_s2": (2, 2, 64, False),
+    "k3_s1": (3, 1, 64, True),
+    "k5_s1": (5, 1, 64, True),
+}
+C = 64
+
+
+def _fresh(x: SparseTensor) -> SparseTensor:
+    """The same voxels with an empty kernel-map cache, so the next conv builds its map."""
+    x.cset.cache.clear()
+    return x
+
+
+def _spconv_input(x: SparseTensor, shift: torch.Tensor):
+    c = x.coords.to(torch.int64).clone()
+    c[:, 1:] = torch.div(c[:, 1:] - shift, x.stride, rounding_mode="floor")
+    shape = (c[:, 1:].max(0).values + 2).tolist()
+    return spconv.SparseConvTensor(x.feats, c.to(torch.int32), shape, x.batch_size)
+
+
+def _spconv_layer(k: int, s: int, cin: int, device):
+    if s == 1:
+        layer = spconv.SubMConv3d(cin, C, k, bias=False)
+    else:
+        layer = spconv.SparseConv3d(cin, C, k, s, bias=False)
+    return layer.to(device)
+
+
+def bench_layer(name, x_stem, x_s2, device, reps, peak):
+    k, s, cin, on_s2 = LAYERS[name]
+    x = x_s2 if on_s2 else x_stem
+    g = torch.Generator(device="cpu").manual_seed(0)
+    feats = torch.randn(len(x), cin, generator=g).to(device) if cin > 1 else x.feats
+    x = x.replace(feats)
+    conv = SparseConv3d(cin, C, k, stride=s).to(device)
+    row: dict = {"layer": name, "kernel": k, "stride": s, "in_channels": cin, "out_channels": C}
+    row["voxels_in"] = len(x)
+    with torch.no_grad():
+        _, kmap = conv.kernel_map(_fresh(x))
+        y = conv(x)
+    row["voxels_out"] = len(y)
+    row["pairs"] = kmap.num_pairs
+    row["pairs_per_output"] = kmap.num_pairs / len(y)
+    flops_fwd = 2 * kmap.num_pairs * cin * C
+    # The first layer's input is data: its backward needs no input gradient.
+    need_x = cin > 1
+    flops_bwd = flops_fwd * (2 if need_x else 1)
+
+    def build():
+        conv.kernel_map(_fresh(x))
+
+    def fwd_with_map():
+        with torch.no_grad():
+            conv(_fresh(x))
+
+    def fwd_cached():
+        with torch.no_grad():
+            conv(x)
+
+    probe = torch.randn(len(y), C, generator=g).to(device)
+
+    def fwd_bwd():
+        f = x.feats.detach().requires_grad_(need_x)
+        out = conv(x.replace(f))
+        (out.feats * probe).sum().backward()
+        conv.weight.grad = None
+
+    t_map = timeit(build, device, reps)
+    t_fwd = timeit(fwd_with_map, device, reps)
+    conv.kernel_map(x)
+    t_fwd_c = timeit(fwd_cached, device, reps)
+    t_fb = timeit(fwd_bwd, device, reps)
+    row.update(
+        map_ms=t_map * 1e3,
+        forward_ms=t_fwd * 1e3,
+        forward_cached_map_ms=t_fwd_c * 1e3,
+        forward_backward_ms=t_fb * 1e3,
+        forward_gflops=flops_fwd / t_fwd_c / 1e9,
+        forward_backward_gflops=(flops_fwd + flops_bwd) / t_fb / 1e9,
+        forward_gflops_map_included=flops_fwd / t_fwd / 1e9,
+    )
+    row["forward_pct_of_gemm_peak"] = 100 * row["forward_gflops"] / peak
+    row["forward_backward_pct_of_gemm_peak"] = 100 * row["forward_backward_gflops"] / peak
+    row["peak_mem_forward_mib"] = peak_memory_mib(fwd_with_map, device)
+    row["peak_mem_forward_backward_mib"] = peak_memory_mib(fwd_bwd, device)
+
+    if spconv is not None:
+        unit = 2 * x.stride * s
+        shift = torch.div(x.coords[:, 1:].amin(0).to(torch.int64), unit, rounding_mode="floor")
+        shift = shift * unit
+        ref = _spconv_layer(k, s, cin, device)
+
+        def sp_fwd():
+            with torch.no_grad():
+                # A new SparseConvTensor carries no indice cache: spconv builds its map here.
+                return ref(_spconv_input(x, shift))
+
+        t_sp = timeit(sp_fwd, device, reps)
+        row["spconv_forward_ms"] = t_sp * 1e3
+        row["ratio_forward_vs_spconv"] = t_fwd / t_sp
+        a, b = sp_fwd().features, sp_fwd().features
+        # spconv's CPU scatter-add races between threads: two identical calls differ.
+        row["spconv_run_to_run_max_abs_diff"] = float((a - b).abs().max())
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="batches 1 and 8, fewer repetitions")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--batches", type=int, nargs="*", default=None)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    device = torch.device(args.device)
+    clouds = load_real_submaps()
+    batches = args.batches or ([1, 8] if args.quick else [1, 8, 32])
+    peak = gemm_peak_gflops(device)
+    print(f"fp32 GEMM peak: {peak:.1f} GFLOP/s on {device}")
+    rows = []
+    for bs in batches:
+        x, _ = collate(batch_of(clouds, bs), 0.01)
+        x = x.to(device)
+        with torch.no_grad():
+            stem = SparseConv3d(1, C, 2, stride=2).to(device)
+            x_s2 = stem(x.replace(torch.ones(len(x), 1, device=device)))
+        reps = {1: 20, 8: 10}.get(bs, 5)
+        if args.quick:
+            reps = max(3, reps // 4)
+        for name in LAYERS:
+            row = bench_layer(name, x, x_s2, device, reps, peak)
+            row["batch"] = bs
+            rows.append(row)
+            ratio = row.get("ratio_forward_vs_spconv")
+            print(
+                f"batch {bs:3d} {name:18s} voxels {row['voxels_in']:6d}->{row['voxels_out']:6d} "
+                f"map {row['map_ms']:7.2f} ms  fwd {row['forward_ms']:7.2f} ms"
+                + (f" (spconv {row['spconv_forward_ms']:7.2f} ms, x{ratio:.2f})" if ratio else "")
+                + f"  fwd+bwd {row['forward_backward_ms']:7.2f} ms "
+                f"= {row['forward_backward_pct_of_gemm_peak']:4.1f}% of peak"
+            )
+    k5 = [r for r in rows if r["layer"] == "k5_s1" and r["batch"] == max(batches)]
+    summary = {
+        "gemm_peak_gflops": peak,
+        "max_ratio_forward_vs_spconv": max(
+            (r["ratio_forward_vs_spconv"] for r in rows if "ratio_forward_vs_spconv" in r),
+            default=None,
+        ),
+        "k5_fwd_bwd_pct_of_peak_at_largest_batch": k5[0]["forward_backward_pct_of_gemm_peak"]
+        if k5
+        else None,
+    }
+    payload = {"benchmark": "sparse_conv", "environment": environment(device), "summary": summary}
+    payload["results"] = rows
+    suffix = "" if device.type == "cpu" else f"_{device.type}"
+    write_json(args.out or RESULTS / f"sparse_conv{suffix}.json", payload)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""SparseTensor's per-cloud segment operations and dense conversion, against per-cloud loops."""
+
+from __future__ import annotations
+
+import torch
+
+from tests.sparse.helpers import random_batch
+from transloc3d.sparse import SparseConv3d, SparseTensor, sparse_conv
+from transloc3d.sparse import kernel_map as km
+
+
+def _per_cloud(x: SparseTensor, fn):
+    return torch.stack([fn(x.feats[x.batch_index == b]) for b in range(x.batch_size)])
+
+
+def test_segment_reductions_match_per_cloud_loops():
+    x = random_batch(seed=1)
+    torch.testing.assert_close(x.segment_sum(), _per_cloud(x, lambda f: f.sum(0)))
+    torch.testing.assert_close(x.segment_mean(), _per_cloud(x, lambda f: f.mean(0)))
+    torch.testing.assert_close(x.segment_max(), _per_cloud(x, lambda f: f.amax(0)))
+    soft = x.segment_softmax()
+    for b in range(x.batch_size):
+        m = x.batch_index == b
+        torch.testing.assert_close(soft[m], torch.softmax(x.feats[m], 0))
+    pos = x.feats.abs()
+    norm = x.segment_normalize(pos)
+    for b in range(x.batch_size):
+        m = x.batch_index == b
+        torch.testing.assert_close(norm[m], pos[m] / (1e-9 + pos[m].sum(0)))
+    parts = x.split()
+    assert [len(p) for p in parts] == x.batch_counts.tolist()
+    for b, p in enumerate(parts):
+        torch.testing.assert_close(p, x.feats[x.batch_index == b])
+
+
+def test_dense_round_trip():
+    x = random_batch(seed=2, stride=2)
+    dense, origin = x.to_dense()
+    assert dense.shape[:2] == (x.batch_size, x.num_channels)
+    y = SparseTensor.from_dense(dense, origin, stride=2)
+    got = {tuple(c): f for c, f in zip(y.coords.tolist(), y.feats)}
+    for c, f in zip(x.coords.tolist(), x.feats):
+        torch.testing.assert_close(got[tuple(c)], f)
+    assert len(got) == len(x)
+
+
+def test_replace_shares_coordinates_and_maps():
+    x = random_batch(seed=3).to(torch.float32)
+    y = x.replace(x.feats * 2)
+    assert y.cset is x.cset
+    SparseConv3d(3, 3, 3)(x)
+    assert km.submanifold_map(y.cset, 3, 1) is km.submanifold_map(x.cset, 3, 1)
+
+
+def test_gradients_match_finite_differences():
+    x = random_batch(seed=4, sizes=(12, 1, 5), box=3, channels=2)
+    for k, s in ((3, 1), (2, 2), (3, 2)):
+        conv = SparseConv3d(2, 3, k, stride=s).double()
+        _, kmap = conv.kernel_map(x)
+        feats = x.feats.clone().requires_grad_(True)
+        weight = conv.weight.detach().clone().requires_grad_(True)
+        for method in ("pairs", "columns"):
+            assert torch.autograd.gradcheck(
+                lambda f, w, m=kmap, how=method: sparse_conv(f, w, m, how), (feats, weight)
+            )
