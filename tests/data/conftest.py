@@ -22,7 +22,7 @@ def write_run(root: Path, dataset: str, run: str, train_rows, test_rows, layout=
     for spec, rows in ((layout.train, train_rows), (layout.test, test_rows)):
         run_dir = root / layout.name / run
         ts = [str(1000 + i) for i in range(len(rows))]
-        for i, t in enumerate(ts):
+        for t in ts:
             seed = zlib.crc32(f"{run}/{spec.folder}/{t}".encode())
             write_bin(run_dir / spec.folder / f"{t}.bin", _cloud(seed))
         write_locations_csv(run_dir / spec.csv, ts, np.asarray(rows, dtype=float).reshape(-1, 2))
@@ -38,3 +38,13 @@ def bench_writer(tmp_path):
         return root
 
     return write
+
+
+@pytest.fixture
+def cli_main(monkeypatch):
+    """The real `transloc3d` entry point with only this stage's subcommands registered, so that
+    these tests do not depend on the other stages' imports."""
+    from transloc3d import cli
+
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ("transloc3d.data.commands",))
+    return cli.main

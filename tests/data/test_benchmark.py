@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from transloc3d.cli import main
 from transloc3d.data.benchmark import (
     BenchmarkError,
     DatasetLayout,
@@ -104,7 +103,7 @@ def test_missing_dataset_csv_and_folder(root, tmp_path):
         load_benchmark(root, "oxford")
 
 
-def test_unknown_run_in_protocol_names_the_file(root):
+def test_unknown_run_in_protocol_names_the_file(root, cli_main):
     from transloc3d.data.protocol import load_protocol_file
 
     ds = root / "mine"
@@ -119,7 +118,7 @@ def test_unknown_run_in_protocol_names_the_file(root):
     (ds / "protocol.json").write_text(json.dumps(doc))
     with pytest.raises(ValueError, match=r"mine/protocol.json: 'mine' names unknown run 'r9'"):
         load_protocol_file(ds / "protocol.json")
-    assert main(["prepare", "--root", str(root), "--quick", "--no-pickles"]) == 2
+    assert cli_main(["prepare", "--root", str(root), "--quick", "--no-pickles"]) == 2
 
 
 def test_write_bin_refuses_bad_clouds(tmp_path):
@@ -130,21 +129,24 @@ def test_write_bin_refuses_bad_clouds(tmp_path):
     assert not (tmp_path / "x.bin").exists()
 
 
-def test_prepare_cli_counts_and_pickles(bench_writer, tmp_path, capsys):
+def test_prepare_cli_counts_and_pickles(bench_writer, tmp_path, capsys, cli_main):
     from transloc3d.data.benchmark import FolderSpec
     from transloc3d.data.protocol import Region, write_protocol_file
 
     layout = DatasetLayout("mine", FolderSpec("tr", "tr.csv"), FolderSpec("te", "te.csv"))
     for k in range(3):
-        root = bench_writer("mine", f"r{k}", [(0.0, 0), (5.0 + k, 0), (300.0, 0)],
-                            [(0.0, 0), (300.0, 0)], layout)  # fmt: skip
+        root = bench_writer(
+            "mine", f"r{k}", [(0.0, 0), (5.0 + k, 0), (300.0, 0)], [(0.0, 0), (300.0, 0)], layout
+        )
     write_protocol_file(
-        root / "mine/protocol.json", layout, (Region(300.0, 0.0, 20.0),),
+        root / "mine/protocol.json",
+        layout,
+        (Region(300.0, 0.0, 20.0),),
         [{"name": "mine_train", "runs": "all_but_last"}],
         [{"name": "mine_test", "runs": ["r0", "r1", "r2"]}],
-    )  # fmt: skip
+    )
     args = ["prepare", "--root", str(root), "--cache-dir", str(tmp_path / "c")]
-    assert main(args) == 0
+    assert cli_main(args) == 0
     out = capsys.readouterr().out
     assert "mine: 3 runs, 15 submaps valid" in out
     # runs r0, r1 (not the last); the rows at 300 m are inside the region
@@ -154,10 +156,10 @@ def test_prepare_cli_counts_and_pickles(bench_writer, tmp_path, capsys):
     assert (root / "training_queries_mine_train.pickle").is_file()
     assert (root / "mine_test_evaluation_query.pickle").is_file()
     (root / "mine/r2/te/1000.bin").write_bytes(b"\0" * 10)
-    assert main(args + ["--no-pickles"]) == 2
+    assert cli_main(args + ["--no-pickles"]) == 2
     assert "mine/r2/te/1000.bin: 10 bytes" in capsys.readouterr().err
 
 
-def test_prepare_partial_oxford_fails_on_the_run_list(root, capsys):
-    assert main(["prepare", "--root", str(root), "--quick", "--no-pickles"]) == 2
+def test_prepare_partial_oxford_fails_on_the_run_list(root, capsys, cli_main):
+    assert cli_main(["prepare", "--root", str(root), "--quick", "--no-pickles"]) == 2
     assert "run index 5 but" in capsys.readouterr().err

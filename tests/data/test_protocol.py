@@ -1,4 +1,5 @@
-"""Training tuples and test sets against hand-worked answers on tiny benchmarks in the real layout."""
+"""Training tuples and test sets against hand-worked answers, on tiny benchmarks in the real
+layout."""
 
 from __future__ import annotations
 
@@ -15,10 +16,17 @@ N0, E0 = 5735000.0, 621000.0  # far from P1-P4; integer coordinates keep distanc
 def test_region_membership_just_inside_and_outside_each_edge():
     r = P.OXFORD_REGIONS[0]
     for dn, de, inside in [
-        (149.99, 0, True), (150.01, 0, False), (-149.99, 0, True), (-150.01, 0, False),
-        (0, 149.99, True), (0, 150.01, False), (0, -149.99, True), (0, -150.01, False),
-        (149.99, 149.99, True), (149.99, 150.01, False),
-    ]:  # fmt: skip
+        (149.99, 0, True),
+        (150.01, 0, False),
+        (-149.99, 0, True),
+        (-150.01, 0, False),
+        (0, 149.99, True),
+        (0, 150.01, False),
+        (0, -149.99, True),
+        (0, -150.01, False),
+        (149.99, 149.99, True),
+        (149.99, 150.01, False),
+    ]:
         assert bool(r.contains(np.array([[P1N + dn, P1E + de]]))[0]) is inside, (dn, de)
     # exactly on the edge is outside: the inequalities are strict
     square = P.Region(1000.0, 2000.0, 150.0)
@@ -30,11 +38,18 @@ def test_region_membership_just_inside_and_outside_each_edge():
 def baseline_root(bench_writer):
     # run_a, run_b are the training runs; run_c, the last, is left out of the baseline.
     bench_writer(
-        "oxford", "run_a",
-        [(N0, E0), (N0 + 9.5, E0), (N0 + 10.0, E0), (N0 + 50.0, E0),
-         (P1N + 149.99, P1E), (P1N + 150.01, P1E)],
+        "oxford",
+        "run_a",
+        [
+            (N0, E0),
+            (N0 + 9.5, E0),
+            (N0 + 10.0, E0),
+            (N0 + 50.0, E0),
+            (P1N + 149.99, P1E),
+            (P1N + 150.01, P1E),
+        ],
         [(N0, E0)],
-    )  # fmt: skip
+    )
     bench_writer("oxford", "run_b", [(N0, E0), (N0 + 60.5, E0)], [(N0, E0)])
     return bench_writer("oxford", "run_c", [(N0 + 1, E0)], [(N0, E0)])
 
@@ -56,9 +71,14 @@ def test_baseline_tuples_hand_computed(baseline_root, tmp_path):
     # items: 0:N0 1:+9.5 2:+10 3:+50 4:edge 5:N0 (run_b) 6:+60.5
     expected_pos = [[1, 5], [0, 2, 5], [1], [], [], [0, 1], []]
     expected_nn = [
-        [0, 1, 2, 3, 5], [0, 1, 2, 3, 5], [0, 1, 2, 3, 5], [0, 1, 2, 3, 5, 6], [4],
-        [0, 1, 2, 3, 5], [3, 6],
-    ]  # fmt: skip
+        [0, 1, 2, 3, 5],
+        [0, 1, 2, 3, 5],
+        [0, 1, 2, 3, 5],
+        [0, 1, 2, 3, 5, 6],
+        [4],
+        [0, 1, 2, 3, 5],
+        [3, 6],
+    ]
     assert [p.tolist() for p in t.positives] == expected_pos
     assert [n.tolist() for n in t.non_negatives] == expected_nn
     assert t.negatives(0).tolist() == [4, 6]  # 60.5 m and the far edge row

@@ -81,9 +81,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
         raise FileNotFoundError(
             f"{root}: no oxford/, inhouse_datasets/ or dataset folder with a protocol.json"
         )
-    datasets = sorted(
-        {s.dataset for t in training for s in t.sources} | {t.dataset for t in tests}
-    )
+    datasets = sorted({s.dataset for t in training for s in t.sources} | {t.dataset for t in tests})
     for ds in datasets:
         bench = load_benchmark(root, ds)
         if not args.quick:
@@ -94,11 +92,11 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     pickles = None if args.no_pickles else (args.pickles or root)
     for setting in training:
         tuples = P.build_training_tuples(root, setting, cache_dir=args.cache_dir)
-        n_pos = np.array([len(p) for p in tuples.positives])
+        n_pos = np.array([len(p) for p in tuples.positives] or [0])
         print(
             f"training {setting.name}: {len(tuples)} submaps from {len(tuples.run_names)} runs, "
-            f"positives < {setting.positive_radius:g} m: mean {n_pos.mean() if len(n_pos) else 0:.1f}"
-            f", {int((n_pos == 0).sum())} without any"
+            f"positives < {setting.positive_radius:g} m: mean {n_pos.mean():.1f}, "
+            f"{int((n_pos == 0).sum())} without any"
         )
         for split in ("train", "val") if len(tuples.run_names) > 1 else ():
             part = P.build_training_tuples(
@@ -149,8 +147,15 @@ def _cmd_prepare_sequence(args: argparse.Namespace) -> int:
         seed=args.seed,
     )
     result = prepare_sequence(
-        args.format, args.scans, args.poses, args.out, args.dataset, args.run, cfg,
-        calib=args.calib, times=args.times,
-    )  # fmt: skip
+        args.format,
+        args.scans,
+        args.poses,
+        args.out,
+        args.dataset,
+        args.run,
+        cfg,
+        calib=args.calib,
+        times=args.times,
+    )
     print(result)
     return 0

@@ -483,9 +483,20 @@ def build_training_tuples(
         runs = [runs[i] for i in kept_runs]
         run_of, pos = remap[run_of[keep]], pos[keep]
     tuples = TrainingTuples(
-        setting.name, split, root, files, runs, run_of, pos, [], [],
-        setting.positive_radius, setting.non_negative_radius, val, key,
-    )  # fmt: skip
+        setting.name,
+        split,
+        root,
+        files,
+        runs,
+        run_of,
+        pos,
+        [],
+        [],
+        setting.positive_radius,
+        setting.non_negative_radius,
+        val,
+        key,
+    )
     arrays = _load_npz(cache, key) if use_cache else None
     if arrays is not None:
         tuples.positives = _from_csr(arrays["pos"], arrays["pos_off"])
@@ -575,16 +586,25 @@ def build_test_sets(
         db_files, db_pos, query_idx = [], [], []
         for name in names:
             sub = bench.run(name).test
-            inside = np.ones(len(sub), bool) if setting.whole_area else in_regions(
-                sub.positions, setting.regions
-            )  # fmt: skip
+            inside = (
+                np.ones(len(sub), bool)
+                if setting.whole_area
+                else in_regions(sub.positions, setting.regions)
+            )
             db_files.append(sub.files())
             db_pos.append(sub.positions)
             query_idx.append(np.flatnonzero(inside))
         return EvalSets(
-            setting.name, root, names, db_files, db_pos, query_idx, {}, setting.neighbour_radius,
+            setting.name,
+            root,
+            names,
+            db_files,
+            db_pos,
+            query_idx,
+            {},
+            setting.neighbour_radius,
             key,
-        )  # fmt: skip
+        )
 
     params = {"setting": asdict(setting), "runs": names}
     return _cached_eval_sets("test", params, [bench], root, cache_dir, use_cache, build)
@@ -619,9 +639,16 @@ def build_validation_sets(
             db_pos.append(pos[sel])
             query_idx.append(np.arange(len(sel)) if run in val else np.zeros(0, dtype=np.int64))
         return EvalSets(
-            f"{setting.name}_val", root, runs, db_files, db_pos, query_idx, {}, neighbour_radius,
+            f"{setting.name}_val",
+            root,
+            runs,
+            db_files,
+            db_pos,
+            query_idx,
+            {},
+            neighbour_radius,
             key,
-        )  # fmt: skip
+        )
 
     params = {"setting": asdict(setting), "val_runs": sorted(val), "radius": neighbour_radius}
     return _cached_eval_sets("val", params, benches, root, cache_dir, use_cache, build)

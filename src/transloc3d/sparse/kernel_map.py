@@ -145,29 +145,38 @@ def build_grid(
     n_cols = ucols.numel()
     if (n_cols + 1) * ez > GRID_BUDGET:
         return None
-    column_table = torch.full((n_batch * ex * ey,), n_cols, dtype=torch.int64, device=dev)
-    column_table[ucols] = torch.arange(n_cols, device=dev)
+    # Tables fit int32 (both are below GRID_BUDGET entries), which halves their traffic.
+    column_table = torch.full((n_batch * ex * ey,), n_cols, dtype=torch.int32, device=dev)
+    column_table[ucols] = torch.arange(n_cols, device=dev, dtype=torch.int32)
     # One extra all-empty column (row n_cols) answers every look-up into an unoccupied column.
     zgrid = torch.full(((n_cols + 1) * ez,), -1, dtype=torch.int32, device=dev)
     zgrid[col_id * ez + sz] = src.perm.to(torch.int32)
+    k = kernel_size
+    # Row s of this view is the k-voxel z window zgrid[s + j * dilation], j = 0..k-1.
+    windows = zgrid.as_strided((zgrid.numel() - (k - 1) * dilation, k), (1, dilation))
 
     dcol, dz = grid_pos(dst.coords)
-    dz = dz - pad
-    k = kernel_size
+    dcol = dcol.to(torch.int32)
+    dz = (dz + axis[0] * dilation).to(torch.int32)
+    n_out = len(dst)
     wanted = set(range(k**3) if weight_rows is None else weight_rows)
     pairs = []
-    # One (x, y) column offset at a time keeps every temporary at n_out entries, in cache.
+    # One (x, y) column offset at a time keeps every temporary at n_out * k entries, in cache.
     for a, ox in enumerate(axis):
         for b, oy in enumerate(axis):
             rows = [(a * k + b) * k + c for c in range(k)]
             if not wanted.intersection(rows):
                 continue
             start = column_table[dcol + (ox * ey + oy) * dilation].mul_(ez).add_(dz)
-            for c, oz in enumerate(axis):
-                if rows[c] in wanted:
-                    # A view of the z grid shifted by the z offset saves an add per look-up.
-                    row = torch.take(zgrid[pad + oz * dilation :], start)
-                    pairs.append((rows[c], *_pairs_of_row(row)))
+            table = windows.index_select(0, start).t().contiguous()  # (k, n_out), z offsets
+            flat = (table >= 0).view(-1).nonzero().squeeze(1)
+            bounds = torch.arange(0, (k + 1) * n_out, n_out, device=dev)
+            ptr = torch.searchsorted(flat, bounds).tolist()
+            ins = table.view(-1)[flat].to(torch.int64)
+            outs = flat.remainder_(n_out)
+            for c, w in enumerate(rows):
+                if w in wanted:
+                    pairs.append((w, ins[ptr[c] : ptr[c + 1]], outs[ptr[c] : ptr[c + 1]]))
     return KernelMap(pairs, len(src), len(dst))
 
 

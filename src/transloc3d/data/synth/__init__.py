@@ -1,0 +1,1 @@
+"""The synthetic LiDAR city: the embedded default benchmark (see generate.py)."""
