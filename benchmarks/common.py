@@ -69,9 +69,40 @@ def _rss_now_kib() -> int | None:
     return None
 
 
+_M_MMAP_THRESHOLD = -3
+
+
+def _libc():
+    import ctypes
+    import ctypes.util
+
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c"))
+    except OSError:
+        return None
+
+
+def _trim() -> None:
+    """Give free heap pages back to the system, so that reusing them counts as new memory."""
+    libc = _libc()
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
+
+
+def exact_rss_mode() -> bool:
+    """Make the resident set track live memory: glibc then serves every allocation above 64 KiB
+    with its own mapping and returns it on free, so the RSS high-water mark is the peak of live
+    memory. It slows allocation down, so call it only after all timings. Linux/glibc only."""
+    libc = _libc()
+    if libc is None or not hasattr(libc, "mallopt"):
+        return False
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, 64 * 1024))
+
+
 def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | None:
-    """Peak memory that one call of ``fn`` adds: CUDA allocator peak on GPU; on Linux CPUs the
-    resident-set high-water mark (reset through /proc/self/clear_refs) above the RSS before."""
+    """Peak memory that one call of ``fn`` adds: the CUDA allocator's peak on GPU; on Linux CPUs
+    the resident-set high-water mark (reset through /proc/self/clear_refs) above the RSS before,
+    which is the peak of live memory after :func:`exact_rss_mode`."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
         torch.cuda.reset_peak_memory_stats(device)
@@ -79,6 +110,7 @@ def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | N
         fn()
         torch.cuda.synchronize(device)
         return (torch.cuda.max_memory_allocated(device) - before) / 2**20
+    _trim()
     try:
         Path("/proc/self/clear_refs").write_text("5")
     except OSError:

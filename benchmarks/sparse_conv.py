@@ -23,13 +23,13 @@ from common import (  # noqa: E402
     RESULTS,
     batch_of,
     environment,
+    exact_rss_mode,
     gemm_peak_gflops,
     load_real_submaps,
     peak_memory_mib,
     timeit,
     write_json,
 )
-
 from transloc3d.sparse import SparseConv3d, SparseTensor, collate  # noqa: E402
 
 try:
@@ -123,8 +123,11 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
     )
     row["forward_pct_of_gemm_peak"] = 100 * row["forward_gflops"] / peak
     row["forward_backward_pct_of_gemm_peak"] = 100 * row["forward_backward_gflops"] / peak
-    row["peak_mem_forward_mib"] = peak_memory_mib(fwd_with_map, device)
-    row["peak_mem_forward_backward_mib"] = peak_memory_mib(fwd_bwd, device)
+
+    def memory():
+        # Run after every timing of the run: see common.exact_rss_mode.
+        row["peak_mem_forward_mib"] = peak_memory_mib(fwd_with_map, device)
+        row["peak_mem_forward_backward_mib"] = peak_memory_mib(fwd_bwd, device)
 
     if spconv is not None:
         unit = 2 * x.stride * s
@@ -143,7 +146,7 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
         a, b = sp_fwd().features, sp_fwd().features
         # spconv's CPU scatter-add races between threads: two identical calls differ.
         row["spconv_run_to_run_max_abs_diff"] = float((a - b).abs().max())
-    return row
+    return row, memory
 
 
 def main(argv=None) -> int:
@@ -158,7 +161,7 @@ def main(argv=None) -> int:
     batches = args.batches or ([1, 8] if args.quick else [1, 8, 32])
     peak = gemm_peak_gflops(device)
     print(f"fp32 GEMM peak: {peak:.1f} GFLOP/s on {device}")
-    rows = []
+    rows, memory_checks = [], []
     for bs in batches:
         x, _ = collate(batch_of(clouds, bs), 0.01)
         x = x.to(device)
@@ -169,7 +172,8 @@ def main(argv=None) -> int:
         if args.quick:
             reps = max(3, reps // 4)
         for name in LAYERS:
-            row = bench_layer(name, x, x_s2, device, reps, peak)
+            row, memory = bench_layer(name, x, x_s2, device, reps, peak)
+            memory_checks.append(memory)
             row["batch"] = bs
             rows.append(row)
             ratio = row.get("ratio_forward_vs_spconv")
@@ -180,6 +184,9 @@ def main(argv=None) -> int:
                 + f"  fwd+bwd {row['forward_backward_ms']:7.2f} ms "
                 f"= {row['forward_backward_pct_of_gemm_peak']:4.1f}% of peak"
             )
+    if device.type == "cuda" or exact_rss_mode():
+        for memory in memory_checks:
+            memory()
     k5 = [r for r in rows if r["layer"] == "k5_s1" and r["batch"] == max(batches)]
     summary = {
         "gemm_peak_gflops": peak,

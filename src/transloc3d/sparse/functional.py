@@ -49,21 +49,24 @@ def _scatter_conv(
 ) -> torch.Tensor:
     """sum over pairs of x[in] @ W[k] (or W[k]^T) scattered to out rows."""
     c_out = weight.shape[1] if transpose_w else weight.shape[2]
-    w_of = (lambda w: weight[w].t()) if transpose_w else (lambda w: weight[w])
     if kmap.identity is not None:
-        out = torch.mm(x, w_of(kmap.identity))
+        w = weight[kmap.identity]
+        out = torch.mm(x, w.t() if transpose_w else w)
     else:
         out = x.new_zeros(n_out, c_out)
-    m = kmap.max_group
-    if m == 0:
+    if not kmap.pairs:
         return out
-    gbuf = x.new_empty(m, x.shape[1])
-    ybuf = x.new_empty(m, c_out)
-    for w, rows_in, rows_out in kmap.groups():
-        n = rows_in.numel()
-        g = torch.index_select(x, 0, rows_in, out=gbuf[:n])
-        y = torch.mm(g, w_of(w), out=ybuf[:n])
-        out.index_add_(0, rows_out, y)
+    chunks = kmap.scatter_chunks(2)
+    gbuf = x.new_empty(kmap.max_group, x.shape[1])
+    ybuf = x.new_empty(max(c[2].numel() for c in chunks), c_out)
+    for a, b, rows in chunks:
+        s = 0
+        for w, rows_in, _ in kmap.pairs[a:b]:
+            n = rows_in.numel()
+            g = torch.index_select(x, 0, rows_in, out=gbuf[:n])
+            torch.mm(g, weight[w].t() if transpose_w else weight[w], out=ybuf[s : s + n])
+            s += n
+        out.scatter_add_(0, rows[:, None].expand(s, c_out), ybuf[:s])
     return out
 
 
@@ -72,24 +75,31 @@ def _pairs_backward(x, weight, kmap, grad_out, need_x):
     output-gradient rows serve both."""
     grad_w = torch.zeros_like(weight)
     grad_x = None
+    c_in = x.shape[1]
     if kmap.identity is not None:
         torch.mm(x.t(), grad_out, out=grad_w[kmap.identity])
         if need_x:
             grad_x = torch.mm(grad_out, weight[kmap.identity].t())
     if need_x and grad_x is None:
         grad_x = x.new_zeros(x.shape)
-    m = kmap.max_group
-    if m:
-        xbuf = x.new_empty(m, x.shape[1])
-        gbuf = grad_out.new_empty(m, grad_out.shape[1])
-        ybuf = x.new_empty(m, x.shape[1]) if need_x else None
-        for w, rows_in, rows_out in kmap.groups():
+    if not kmap.pairs:
+        return grad_x, grad_w
+    chunks = kmap.scatter_chunks(1)
+    xbuf = x.new_empty(kmap.max_group, c_in)
+    gbuf = grad_out.new_empty(kmap.max_group, grad_out.shape[1])
+    ybuf = x.new_empty(max(c[2].numel() for c in chunks), c_in) if need_x else None
+    for a, b, rows in chunks:
+        s = 0
+        for w, rows_in, rows_out in kmap.pairs[a:b]:
             n = rows_in.numel()
             xg = torch.index_select(x, 0, rows_in, out=xbuf[:n])
             gg = torch.index_select(grad_out, 0, rows_out, out=gbuf[:n])
             torch.mm(xg.t(), gg, out=grad_w[w])
             if need_x:
-                grad_x.index_add_(0, rows_in, torch.mm(gg, weight[w].t(), out=ybuf[:n]))
+                torch.mm(gg, weight[w].t(), out=ybuf[s : s + n])
+            s += n
+        if need_x:
+            grad_x.scatter_add_(0, rows[:, None].expand(s, c_in), ybuf[:s])
     return grad_x, grad_w
 
 

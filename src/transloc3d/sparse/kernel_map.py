@@ -55,10 +55,34 @@ class KernelMap:
     n_out: int
     identity: int | None = None
     max_group: int = field(init=False)
+    _chunks: dict = field(init=False, default_factory=dict, repr=False)
+    _transposed: KernelMap | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self):
         self.pairs = [p for p in self.pairs if p[1].numel() > 0]
         self.max_group = max((p[1].numel() for p in self.pairs), default=0)
+
+    def scatter_chunks(
+        self, side: int, limit: int = 1 << 16
+    ) -> list[tuple[int, int, torch.Tensor]]:
+        """Consecutive runs of groups holding at most ``limit`` pairs (or one group), each with
+        the concatenated rows of ``side`` (1: inputs, 2: outputs) of its pairs. Scattering a
+        run's results in one ``scatter_add_`` beats one ``index_add_`` per group, while a run's
+        buffer stays small enough for the cache. Cached."""
+        key = (side, limit)
+        if key not in self._chunks:
+            runs, start, n = [], 0, 0
+            for g, p in enumerate(self.pairs):
+                if n and n + p[1].numel() > limit:
+                    runs.append((start, g))
+                    start, n = g, 0
+                n += p[1].numel()
+            if n:
+                runs.append((start, len(self.pairs)))
+            self._chunks[key] = [
+                (a, b, torch.cat([self.pairs[g][side] for g in range(a, b)])) for a, b in runs
+            ]
+        return self._chunks[key]
 
     @property
     def num_pairs(self) -> int:
@@ -71,10 +95,15 @@ class KernelMap:
         return iter(self.pairs)
 
     def transposed(self) -> KernelMap:
-        """The same pairs with input and output swapped (for transposed convolutions)."""
-        return KernelMap(
-            [(w, o, i) for w, i, o in self.pairs], self.n_out, self.n_in, self.identity
-        )
+        """The same pairs with input and output swapped (for transposed convolutions and input
+        gradients). Cached."""
+        if self._transposed is None:
+            t = KernelMap(
+                [(w, o, i) for w, i, o in self.pairs], self.n_out, self.n_in, self.identity
+            )
+            t._transposed = self
+            self._transposed = t
+        return self._transposed
 
 
 def _pairs_of_row(row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -126,7 +155,8 @@ def build_grid(
     offsets are ``kernel_axis_offsets * dilation``. ``weight_rows`` restricts the offsets looked
     up (default: all).
     """
-    axis = kernel_axis_offsets(kernel_size)
+    k = kernel_size
+    axis = kernel_axis_offsets(k)
     pad = max(abs(axis[0]), abs(axis[-1])) * dilation
     lo, (ex, ey, ez) = _grid_extent(src, dst, unit, pad)
     n_batch = max(src.batch_size, dst.batch_size)
@@ -151,7 +181,6 @@ def build_grid(
     # One extra all-empty column (row n_cols) answers every look-up into an unoccupied column.
     zgrid = torch.full(((n_cols + 1) * ez,), -1, dtype=torch.int32, device=dev)
     zgrid[col_id * ez + sz] = src.perm.to(torch.int32)
-    k = kernel_size
     # Row s of this view is the k-voxel z window zgrid[s + j * dilation], j = 0..k-1.
     windows = zgrid.as_strided((zgrid.numel() - (k - 1) * dilation, k), (1, dilation))
 
@@ -159,24 +188,32 @@ def build_grid(
     dcol = dcol.to(torch.int32)
     dz = (dz + axis[0] * dilation).to(torch.int32)
     n_out = len(dst)
-    wanted = set(range(k**3) if weight_rows is None else weight_rows)
+    rows = list(range(k**3)) if weight_rows is None else sorted(weight_rows)
+    wanted = set(rows)
+    # The (x, y) column offsets that hold a wanted row; each yields k rows, one per z offset.
+    xy_all = sorted({w // k for w in rows})
+    # Look up a block of column offsets at once: few calls for small sets, temporaries that stay
+    # in cache (about 2^18 entries) for large ones.
+    block = max(1, (1 << 18) // max(n_out, 1))
     pairs = []
-    # One (x, y) column offset at a time keeps every temporary at n_out * k entries, in cache.
-    for a, ox in enumerate(axis):
-        for b, oy in enumerate(axis):
-            rows = [(a * k + b) * k + c for c in range(k)]
-            if not wanted.intersection(rows):
-                continue
-            start = column_table[dcol + (ox * ey + oy) * dilation].mul_(ez).add_(dz)
-            table = windows.index_select(0, start).t().contiguous()  # (k, n_out), z offsets
-            flat = (table >= 0).view(-1).nonzero().squeeze(1)
-            bounds = torch.arange(0, (k + 1) * n_out, n_out, device=dev)
-            ptr = torch.searchsorted(flat, bounds).tolist()
-            ins = table.view(-1)[flat].to(torch.int64)
-            outs = flat.remainder_(n_out)
-            for c, w in enumerate(rows):
-                if w in wanted:
-                    pairs.append((w, ins[ptr[c] : ptr[c + 1]], outs[ptr[c] : ptr[c + 1]]))
+    for b0 in range(0, len(xy_all), block):
+        xy = xy_all[b0 : b0 + block]
+        steps = [(axis[c // k] * ey + axis[c % k]) * dilation for c in xy]
+        steps = torch.tensor(steps, dtype=torch.int32, device=dev)
+        start = column_table[dcol[None, :] + steps[:, None]].mul_(ez).add_(dz)  # (n_xy, n_out)
+        # (k, n_xy * n_out): for every z offset, the input row each look-up finds, or -1.
+        table = windows.index_select(0, start.view(-1)).t().contiguous()
+        flat = (table >= 0).view(-1).nonzero().squeeze(1)
+        n_groups = k * len(xy)
+        bounds = torch.arange(n_out, n_groups * n_out, n_out, device=dev)
+        cuts = torch.searchsorted(flat, bounds)
+        ins = torch.tensor_split(table.view(-1)[flat].to(torch.int64), cuts)
+        outs = torch.tensor_split(flat.remainder_(n_out), cuts)
+        # Group g is z offset g // n_xy of column offset xy[g % n_xy].
+        for g in range(n_groups):
+            w = xy[g % len(xy)] * k + g // len(xy)
+            if w in wanted:
+                pairs.append((w, ins[g], outs[g]))
     return KernelMap(pairs, len(src), len(dst))
 
 
