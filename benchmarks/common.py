@@ -49,20 +49,11 @@ def timeit(fn: Callable[[], object], device: torch.device, reps: int, warmup: in
     return statistics.median(times)
 
 
-def _rss_peak_kib() -> int | None:
+def _proc_status_kib(field: str) -> int | None:
+    """A memory figure of /proc/self/status (``VmHWM``, ``VmRSS``), in KiB; None off Linux."""
     try:
         for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
-def _rss_now_kib() -> int | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1])
     except OSError:
         return None
@@ -115,9 +106,9 @@ def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | N
         Path("/proc/self/clear_refs").write_text("5")
     except OSError:
         return None
-    before = _rss_now_kib()
+    before = _proc_status_kib("VmRSS")
     fn()
-    peak = _rss_peak_kib()
+    peak = _proc_status_kib("VmHWM")
     if before is None or peak is None:
         return None
     return max(peak - before, 0) / 1024

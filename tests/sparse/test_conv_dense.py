@@ -45,13 +45,17 @@ def test_conv_matches_dense(k, s, d, in_stride, method):
     w_dense = conv.weight.detach().clone().requires_grad_(True)
     f_dense = x.feats.clone().requires_grad_(True)
     ref = dense_conv(x.replace(f_dense), w_dense, k, s, d, y.coords)
-    torch.testing.assert_close(y.feats, ref, rtol=1e-6, atol=1e-6)
+    assert_same_outputs_and_grads(y.feats, ref, (feats, conv.weight), (f_dense, w_dense))
 
+
+def assert_same_outputs_and_grads(out, ref, params, ref_params, tol=1e-6):
+    """Outputs equal, and the gradients of a random projection of them equal too."""
+    torch.testing.assert_close(out, ref, rtol=tol, atol=tol)
     probe = torch.randn_like(ref)
-    (y.feats * probe).sum().backward()
+    (out * probe).sum().backward()
     (ref * probe).sum().backward()
-    torch.testing.assert_close(feats.grad, f_dense.grad, rtol=1e-6, atol=1e-6)
-    torch.testing.assert_close(conv.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)
+    for p, q in zip(params, ref_params, strict=True):
+        torch.testing.assert_close(p.grad, q.grad, rtol=tol, atol=tol)
 
 
 @pytest.mark.parametrize("k,d", [(2, 1), (3, 1), (2, 2)])
@@ -67,12 +71,7 @@ def test_transposed_conv_matches_dense(k, d):
     w_dense = up.weight.detach().clone().requires_grad_(True)
     f_dense = coarse.feats.detach().clone().requires_grad_(True)
     ref = dense_conv_transpose(coarse.replace(f_dense), w_dense, k, 2, d, x.cset)
-    torch.testing.assert_close(y.feats, ref, rtol=1e-6, atol=1e-6)
-    probe = torch.randn_like(ref)
-    (y.feats * probe).sum().backward()
-    (ref * probe).sum().backward()
-    torch.testing.assert_close(feats.grad, f_dense.grad, rtol=1e-6, atol=1e-6)
-    torch.testing.assert_close(up.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)
+    assert_same_outputs_and_grads(y.feats, ref, (feats, up.weight), (f_dense, w_dense))
 
 
 def test_kernel_offsets_order_and_weight_shape():

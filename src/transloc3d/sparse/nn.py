@@ -69,7 +69,7 @@ class SparseConv3d(nn.Module):
             return x.cset, km.submanifold_map(x.cset, self.kernel_size, self.dilation)
         return km.strided_map(x.cset, self.kernel_size, self.stride, self.dilation)
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
+    def _check_input(self, x) -> None:
         if not isinstance(x, SparseTensor):
             raise TypeError(f"{type(self).__name__} expects a SparseTensor, got {type(x).__name__}")
         if x.num_channels != self.in_channels:
@@ -77,6 +77,9 @@ class SparseConv3d(nn.Module):
                 f"{type(self).__name__}: input has {x.num_channels} channels, "
                 f"expected {self.in_channels}"
             )
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check_input(x)
         out_set, kmap = self.kernel_map(x)
         y = sparse_conv(x.feats, self.weight, kmap)
         if self.bias is not None:
@@ -104,11 +107,7 @@ class SparseConvTranspose3d(SparseConv3d):
         super().__init__(in_channels, out_channels, kernel_size, stride, dilation, bias)
 
     def forward(self, x: SparseTensor, out_coords: SparseTensor | None = None) -> SparseTensor:
-        if x.num_channels != self.in_channels:
-            raise ValueError(
-                f"{type(self).__name__}: input has {x.num_channels} channels, "
-                f"expected {self.in_channels}"
-            )
+        self._check_input(x)
         fine = out_coords.cset if out_coords is not None else x.cset.parent
         if fine is None:
             raise ValueError("no finer coordinate set known: pass out_coords")
