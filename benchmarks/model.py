@@ -1,237 +1,160 @@
-"""Inference and training speed of TransLoc3D and MinkLoc3D on the real submaps.
+"""Inference and training speed and memory of TransLoc3D and MinkLoc3D on real LiDAR submaps.
 
-    python benchmarks/model.py            # batches 1, 16, 64 and a training step at 32 (~3 min)
-    python benchmarks/model.py --quick    # batches 1 and 16, a training step at 8
+    python benchmarks/model.py [--quick] [--device cpu|cuda] [--out FILE]
 
-For each model (the paper's configs): clouds/s end to end (quantise + forward, as
-``model.embed``) and forward only (kernel maps built afresh, as for a new batch), the FLOPs of
-the forward (transloc3d.models.count_flops) and the achieved FLOP/s against an fp32 GEMM peak
-(a 4096^3 matmul) measured in the same run, and the peak resident memory of each measurement.
-Peak memory: the process's resident high-water mark (VmHWM) is reset through
-/proc/self/clear_refs before each measurement and read afterwards, so it is the peak of that
-measurement (model, inputs and the Python process included; baseline reported alongside).
-Where /proc cannot be reset the figure is ``ru_maxrss``, the peak of the run so far.
+For each model (the paper's configs) on the real submaps of ../shared/data/real_submaps, repeated
+to fill the batch: inference at batches 1, 16 and 64 (--quick: 1 and 16) end to end (quantise +
+forward, as ``model.embed``; kernel maps are built afresh for every batch) and forward only, the
+forward's FLOPs (``transloc3d.models.count_flops``: 2 x multiply-adds of every convolution pair
+and linear map) and the achieved FLOP/s against the fp32 GEMM peak measured in the same run; a
+training step (forward, triplet loss, backward, Adam) at batch 32 (--quick: 8). Times are
+medians after a warm-up. Peak memory is what one call adds (common.peak_memory_mib), measured
+after every timing. Results go to benchmarks/results/model[_DEVICE].json.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import resource
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from transloc3d.models import build_model, count_flops
-from transloc3d.sparse import collate
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import (  # noqa: E402
+    RESULTS,
+    batch_of,
+    environment,
+    exact_rss_mode,
+    gemm_peak_gflops,
+    load_real_submaps,
+    peak_memory_mib,
+    timeit,
+    write_json,
+)
+from transloc3d.models import build_model, count_flops  # noqa: E402
+from transloc3d.sparse import collate  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-SUBMAPS = ROOT.parent / "shared" / "data" / "real_submaps"
-TARGET_FRACTION = 0.35  # of the GEMM peak, TransLoc3D inference at batch 16
-
-
-def _status_mib(field: str) -> float | None:
-    """A memory field of /proc/self/status (VmHWM, VmRSS) in MiB, or None off Linux."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(field + ":"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return None
-
-
-def rss_mb() -> float:
-    """Peak resident memory (MiB) since the last :func:`reset_peak`."""
-    peak = _status_mib("VmHWM")
-    return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+MODELS = ("transloc3d", "minkloc3d")
+TARGET = 0.35  # of the GEMM peak: TransLoc3D inference at batch 16
 
 
-def current_rss_mb() -> float:
-    rss = _status_mib("VmRSS")
-    return rss if rss is not None else float("nan")
-
-
-def reset_peak() -> bool:
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
-
-
-def gemm_peak(n: int, repeats: int) -> float:
-    """Best fp32 GEMM GFLOP/s of an n^3 matmul."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best / 1e9
-
-
-def load_submaps() -> list[torch.Tensor]:
-    files = sorted(SUBMAPS.glob("*.bin"))
-    if not files:
-        sys.exit(f"no real submaps under {SUBMAPS}")
-    return [torch.from_numpy(np.fromfile(f, dtype=np.float64).reshape(-1, 3)) for f in files]
-
-
-def timed(fn, repeats: int) -> float:
-    """Median seconds of ``fn()`` after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
-
-
-def bench_inference(model, clouds, batch, repeats, peak_gflops) -> dict:
-    batch_clouds = [clouds[i % len(clouds)] for i in range(batch)]
+def bench_inference(model, clouds, device, reps, peak):
+    """One inference row, and a function measuring its peak memory (run after all timings)."""
     voxel = model.config.voxel_size
-    model.eval()
+
+    def quantise():
+        return collate(clouds, voxel)[0]
+
+    def embed():
+        model.eval()  # the memory check runs later, after the training step
+        with torch.inference_mode():
+            return model(quantise())
+
     with torch.inference_mode():
-        x, _ = collate(batch_clouds, voxel)
-        flops = count_flops(model, x)["total"]
-
-        def forward():
-            model(collate(batch_clouds, voxel)[0])  # fresh voxels: kernel maps rebuilt
-
-        t_collate = timed(lambda: collate(batch_clouds, voxel), repeats)
-        reset_peak()
-        base = current_rss_mb()
-        t_total = timed(forward, repeats)
-        peak = rss_mb()
-    t_forward = t_total - t_collate
-    return {
-        "batch": batch,
-        "clouds_per_s": batch / t_total,
-        "forward_clouds_per_s": batch / t_forward,
+        flops = count_flops(model, quantise())["total"]
+    t_quantise = timeit(quantise, device, reps)
+    t_total = timeit(embed, device, reps)
+    t_forward = max(t_total - t_quantise, 1e-9)
+    b = len(clouds)
+    row = {
+        "kind": "inference",
+        "batch": b,
+        "clouds_per_s": b / t_total,
+        "forward_clouds_per_s": b / t_forward,
         "ms_per_batch": 1e3 * t_total,
-        "quantise_ms": 1e3 * t_collate,
-        "gflop_per_cloud": flops / batch / 1e9,
+        "quantise_ms": 1e3 * t_quantise,
+        "gflop_per_cloud": flops / b / 1e9,
         "gflop_per_s": flops / t_forward / 1e9,
-        "fraction_of_gemm_peak": flops / t_forward / 1e9 / peak_gflops,
-        "peak_rss_mib": peak,
-        "rss_before_mib": base,
+        "pct_of_gemm_peak": 100 * flops / t_forward / 1e9 / peak,
     }
 
+    return row, lambda: peak_memory_mib(embed, device)
 
-def bench_train(model, clouds, batch, repeats) -> dict:
-    """Forward, a triplet loss, backward and an Adam step on ``batch`` clouds."""
-    batch_clouds = [clouds[i % len(clouds)] for i in range(batch)]
-    model.train()
+
+def bench_train(model, clouds, device, reps):
     opt = torch.optim.Adam(model.parameters(), lr=2e-4)
     loss_fn = torch.nn.TripletMarginLoss(margin=0.2)
 
     def step():
-        x, _ = collate(batch_clouds, model.config.voxel_size)
-        d = model(x)
+        model.train()
+        d = model(collate(clouds, model.config.voxel_size)[0])
         loss = loss_fn(d, d.roll(1, 0), d.roll(2, 0))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    reset_peak()
-    base = current_rss_mb()
-    t = timed(step, repeats)
-    return {
-        "batch": batch,
-        "step_s": t,
-        "clouds_per_s": batch / t,
-        "peak_rss_mib": rss_mb(),
-        "rss_before_mib": base,
-    }
+    t = timeit(step, device, reps)
+    row = {"kind": "train", "batch": len(clouds), "step_s": t, "clouds_per_s": len(clouds) / t}
+
+    return row, lambda: peak_memory_mib(step, device)
 
 
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        pass
-    return {
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-    }
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="batches 1 and 16, train batch 8")
-    ap.add_argument("--models", nargs="+", default=["transloc3d", "minkloc3d"])
-    ap.add_argument("--batches", type=int, nargs="+", help="inference batch sizes")
-    ap.add_argument("--train-batch", type=int, help="training batch size (default 32)")
-    ap.add_argument("--repeats", type=int, help="timed repeats per measurement")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model.json")
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="batches 1 and 16, training batch 8")
+    ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
+    ap.add_argument("--out", type=Path, help="JSON file (default benchmarks/results/model.json)")
     args = ap.parse_args(argv)
-    batches = args.batches or ([1, 16] if args.quick else [1, 16, 64])
-    train_batch = args.train_batch or (8 if args.quick else 32)
-    repeats = args.repeats or (2 if args.quick else 3)
+    device = torch.device(args.device)
+    batches = [1, 16] if args.quick else [1, 16, 64]
+    train_batch = 8 if args.quick else 32
+    # More repeats at small batches: a neighbour's burst on a shared machine weighs less.
+    reps = {1: 8, 16: 4}  # per batch size; 3 above
+    if args.quick:
+        reps = {b: max(2, r // 2) for b, r in reps.items()}
 
     torch.manual_seed(0)
-    clouds = load_submaps()
-    peak = gemm_peak(4096, 2 if args.quick else 3)
-    print(f"fp32 GEMM peak (4096^3): {peak:.1f} GFLOP/s on {torch.get_num_threads()} threads")
-    result = {
-        "command": " ".join(["python", "benchmarks/model.py", *(argv or sys.argv[1:])]),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "machine": machine(),
-        "submaps": len(clouds),
-        "gemm_peak_gflop_per_s": peak,
-        "peak_memory_method": "VmHWM after /proc/self/clear_refs"
-        if reset_peak()
-        else "ru_maxrss (not reset)",
-        "models": {},
-    }
+    submaps = [c.to(device) for c in load_real_submaps()]
+    peak = gemm_peak_gflops(device, reps=3 if args.quick else 5)
+    print(f"fp32 GEMM peak: {peak:.0f} GFLOP/s")
+    rows, memory_checks = [], []
     for name in args.models:
-        model = build_model(name)
-        entry = {"parameters": sum(p.numel() for p in model.parameters()), "inference": []}
+        model = build_model(name).to(device)
+        params = sum(p.numel() for p in model.parameters())
         for b in batches:
-            r = bench_inference(model, clouds, b, repeats, peak)
-            entry["inference"].append(r)
+            n_reps = reps.get(b, 2 if args.quick else 3)
+            row, memory = bench_inference(model, batch_of(submaps, b), device, n_reps, peak)
+            rows.append(row | {"model": name, "parameters": params})
+            memory_checks.append(memory)
             print(
-                f"{name:>10} batch {b:>3}: {r['clouds_per_s']:6.1f} clouds/s "
-                f"(forward {r['forward_clouds_per_s']:6.1f}), "
-                f"{r['gflop_per_cloud']:.2f} GFLOP/cloud, "
-                f"{r['gflop_per_s']:6.1f} GFLOP/s = {100 * r['fraction_of_gemm_peak']:4.1f}% of "
-                f"peak, peak RSS {r['peak_rss_mib']:.0f} MiB"
+                f"{name:>10} batch {b:3d}: {row['clouds_per_s']:6.1f} clouds/s "
+                f"(forward {row['forward_clouds_per_s']:6.1f}), {row['gflop_per_cloud']:.2f} "
+                f"GFLOP/cloud, {row['gflop_per_s']:5.1f} GFLOP/s = "
+                f"{row['pct_of_gemm_peak']:4.1f}% of peak"
             )
-        t = bench_train(model, clouds, train_batch, max(1, repeats - 1))
-        entry["train"] = t
+        row, memory = bench_train(model, batch_of(submaps, train_batch), device, 2)
+        rows.append(row | {"model": name, "parameters": params})
+        memory_checks.append(memory)
         print(
-            f"{name:>10} train batch {train_batch}: {t['step_s']:.2f} s/step "
-            f"({t['clouds_per_s']:.1f} clouds/s), peak RSS {t['peak_rss_mib']:.0f} MiB"
+            f"{name:>10} train batch {train_batch}: {row['step_s']:.2f} s/step "
+            f"({row['clouds_per_s']:.1f} clouds/s)"
         )
-        result["models"][name] = entry
-    if "transloc3d" in result["models"]:
-        at16 = [r for r in result["models"]["transloc3d"]["inference"] if r["batch"] == 16]
-        if at16:
-            frac = at16[0]["fraction_of_gemm_peak"]
-            result["target"] = {
-                "transloc3d_batch16_fraction_of_peak": frac,
-                "required": TARGET_FRACTION,
-                "met": frac >= TARGET_FRACTION,
-            }
-            print(f"target: {100 * frac:.1f}% of GEMM peak (need {100 * TARGET_FRACTION:.0f}%)")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    # After every timing: exact_rss_mode slows allocation down.
+    if device.type == "cuda" or exact_rss_mode():
+        for row, memory in zip(rows, memory_checks, strict=True):
+            row["peak_mem_mib"] = mem = memory()
+            shown = "n/a" if mem is None else f"+{mem:.0f} MiB"
+            print(f"{row['model']:>10} {row['kind']} batch {row['batch']}: peak memory {shown}")
+    at16 = [
+        r
+        for r in rows
+        if r["model"] == "transloc3d" and r["kind"] == "inference" and r["batch"] == 16
+    ]
+    summary = {"gemm_peak_gflops": peak}
+    if at16:
+        pct = at16[0]["pct_of_gemm_peak"]
+        summary.update(
+            transloc3d_batch16_pct_of_peak=pct,
+            target_pct=100 * TARGET,
+            target_met=pct >= 100 * TARGET,
+        )
+        print(f"TransLoc3D at batch 16: {pct:.1f}% of the GEMM peak (target {100 * TARGET:.0f}%)")
+    payload = {"benchmark": "model", "environment": environment(device), "summary": summary}
+    payload["results"] = rows
+    suffix = "" if device.type == "cpu" else f"_{device.type}"
+    write_json(args.out or RESULTS / f"model{suffix}.json", payload)
     return 0
 
 

@@ -230,7 +230,10 @@ def submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ker
     """Map of a stride-1 convolution with output on the input's voxels. Cached on ``cset``."""
     key = ("kmap", kernel_size, 1, dilation)
     if key not in cset.cache:
-        if kernel_size % 2 == 1:
+        if kernel_size == 1:
+            # A 1^3 kernel is one GEMM on the voxels: no look-up at all.
+            kmap = KernelMap([], len(cset), len(cset), identity=0)
+        elif kernel_size % 2 == 1:
             kv = kernel_size**3
             half = _map(cset, cset, kernel_size, dilation, list(range(kv // 2)))
             # Offset -d has weight row kv-1-k and the same pairs as d, swapped.

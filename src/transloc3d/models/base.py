@@ -1,0 +1,102 @@
+"""What every place-recognition network offers: batched forward and ``embed``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from transloc3d.modules.segments import split_clouds
+from transloc3d.sparse import SparseTensor, collate
+
+
+class PlaceRecognitionNet(nn.Module):
+    """A network mapping a batch of voxelised clouds to one descriptor per cloud.
+
+    ``forward(x, return_aux=False)`` takes a :class:`SparseTensor` from
+    :func:`transloc3d.sparse.collate` (features (N, in_channels)) and returns (B, D) descriptors,
+    differentiable for training; with ``return_aux=True`` it returns ``(descriptors, aux)`` where
+    ``aux`` holds at least ``"local_features"`` (the SparseTensor that is pooled).
+
+    ``eval_chunk_voxels``: in eval mode without gradients, a batch of more input voxels runs as
+    consecutive groups of whole clouds of at most that many voxels. Eval-mode computation is per
+    cloud, so the descriptors are the same; the per-voxel tensors then stay in cache (about 15%
+    faster at batch 16 on a 2-core CPU) and peak memory stops growing with the batch. ``None``
+    turns it off.
+    """
+
+    #: About four 4096-point submaps at voxel size 0.01.
+    eval_chunk_voxels: int | None = 12288
+
+    def __init__(self, config):
+        super().__init__()
+        self.config = config
+
+    def forward(self, x: SparseTensor, return_aux: bool = False) -> Any:
+        x = self._input(x)
+        chunk = self.eval_chunk_voxels
+        if chunk and not return_aux and len(x) > chunk:
+            if not self.training and not torch.is_grad_enabled():
+                return torch.cat([self.descriptors(g) for g in split_clouds(x, chunk)])
+        return self.descriptors(x, return_aux)
+
+    def descriptors(self, x: SparseTensor, return_aux: bool = False) -> Any:
+        """The network on one batch (``forward`` minus the input checks and eval chunking)."""
+        raise NotImplementedError
+
+    @property
+    def descriptor_size(self) -> int:
+        raise NotImplementedError
+
+    def _input(self, x: SparseTensor) -> SparseTensor:
+        if not isinstance(x, SparseTensor):
+            raise TypeError(
+                f"{type(self).__name__} expects a SparseTensor (see transloc3d.sparse.collate), "
+                f"got {type(x).__name__}; use .embed() for a list of point clouds"
+            )
+        if x.num_channels != self.config.in_channels:
+            raise ValueError(
+                f"{type(self).__name__}: input has {x.num_channels} feature channels, "
+                f"the config expects in_channels={self.config.in_channels}"
+            )
+        dtype = self.dtype
+        return x if x.dtype == dtype else x.replace(x.feats.to(dtype))
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.parameters()).dtype
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def embed(
+        self, clouds: Sequence[torch.Tensor | np.ndarray], batch_size: int = 32
+    ) -> torch.Tensor:
+        """(len(clouds), D) descriptors of (n_i, 3) point clouds (coordinates in [-1, 1]).
+
+        Quantises at the config's ``voxel_size`` and batches ``batch_size`` clouds at a time,
+        under ``torch.inference_mode()`` and in eval mode (running BN statistics, so each
+        descriptor depends on its own cloud only); the previous train/eval mode is restored.
+        """
+        clouds = list(clouds)
+        if not clouds:
+            raise ValueError("embed needs at least one cloud")
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        device = self.device
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.inference_mode():
+                out = []
+                for i in range(0, len(clouds), batch_size):
+                    chunk = [torch.as_tensor(c).to(device) for c in clouds[i : i + batch_size]]
+                    x, _ = collate(chunk, self.config.voxel_size)
+                    out.append(self(x))
+                return torch.cat(out)
+        finally:
+            self.train(was_training)

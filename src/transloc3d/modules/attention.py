@@ -1,0 +1,124 @@
+"""External attention (Guo et al. 2021) with offset attention, per cloud over its voxels."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from transloc3d.modules.segments import cloud_spans, inverse_order
+from transloc3d.sparse import BatchNorm, Linear, ReLU, SparseTensor
+
+
+def linear_bn_relu(in_channels: int, out_channels: int) -> nn.Sequential:
+    """Per-voxel linear map (no bias), BN, ReLU: the transformer's projections."""
+    return nn.Sequential(
+        Linear(in_channels, out_channels, bias=False), BatchNorm(out_channels), ReLU()
+    )
+
+
+class ExternalAttention(nn.Module):
+    """One external-attention layer with offset attention (TransLoc3D's EA layer).
+
+    Queries are a linear map (no bias) of the input; the keys are a learnable memory ``M``
+    (C x S) shared by all clouds, and the values a linear map (with bias) of the keys, so there
+    is no second memory. Per head: ``A = softmax_S(q K)`` (no 1/sqrt(d) scaling), then every
+    slot's column is divided by ``eps + its sum over the cloud's own voxels`` (the double
+    normalisation). Output: ``x + ReLU(BN(Linear(A V - x)))`` (note the order F_EA - F_in).
+    """
+
+    def __init__(self, channels: int, memory_size: int, heads: int = 2, eps: float = 1e-9):
+        super().__init__()
+        if channels % heads:
+            raise ValueError(f"channels ({channels}) must be divisible by heads ({heads})")
+        self.channels = channels
+        self.memory_size = memory_size
+        self.heads = heads
+        self.eps = eps
+        self.query = nn.Linear(channels, channels, bias=False)
+        self.memory = nn.Parameter(torch.empty(channels, memory_size))
+        self.value = nn.Linear(channels, channels, bias=True)
+        self.transform = nn.Linear(channels, channels, bias=True)
+        self.norm = nn.BatchNorm1d(channels)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # As the reference: N(0, sqrt(2 / S)), then every memory slot (column) of unit length.
+        nn.init.normal_(self.memory, 0.0, math.sqrt(2.0 / self.memory_size))
+        with torch.no_grad():
+            self.memory.div_(1e-6 + self.memory.norm(dim=0, keepdim=True))
+        for m in (self.query, self.value, self.transform, self.norm):
+            m.reset_parameters()
+
+    def slot_softmax(self, x: SparseTensor) -> torch.Tensor:
+        """(heads, N, S) softmax over the memory slots of every voxel's energies."""
+        n, h = len(x), self.heads
+        q = self.query(x.feats).view(n, h, self.channels // h).transpose(0, 1)
+        energy = torch.bmm(q, self.memory.view(h, -1, self.memory_size))
+        return torch.softmax(energy, dim=-1)
+
+    def attention(self, x: SparseTensor) -> torch.Tensor:
+        """(heads, N, S) doubly normalised attention: the slot softmax divided by
+        ``eps + its sum over the cloud's voxels`` (for inspection; forward fuses the division
+        into the values)."""
+        attn = self.slot_softmax(x).transpose(0, 1)  # (N, H, S) view
+        return x.segment_normalize(attn, self.eps).transpose(0, 1)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        n, h = len(x), self.heads
+        d = self.channels // h
+        attn = self.slot_softmax(x)
+        values = self.value(self.memory.t()).view(self.memory_size, h, d).transpose(0, 1)
+        # Per cloud, A_b / colsum_b @ V == A_b @ (V / colsum_b^T): dividing the (S, d) values
+        # instead of the (N, S) attention saves two passes over the largest tensor.
+        order, spans = cloud_spans(x)
+        if order is not None:
+            attn = attn.index_select(1, order)
+        parts = []
+        # split, not slicing: a slice's backward allocates a zero tensor of the full size.
+        for a in attn.split([e - s for s, e in spans], dim=1):
+            col = a.sum(1).unsqueeze(2)  # (H, S, 1)
+            parts.append(torch.bmm(a, values / (col + self.eps)))
+        out = torch.cat(parts, 1)  # (H, N, d)
+        if order is not None:
+            out = out.index_select(1, inverse_order(order))
+        out = out.transpose(0, 1).reshape(n, self.channels)
+        offset = torch.relu(self.norm(self.transform(out - x.feats)))
+        return x.replace(x.feats + offset)
+
+    def flop_count(self, args, output) -> int:
+        # The attention GEMMs; query/value/transform are nn.Linear, counted on their own.
+        n = len(args[0])
+        return 2 * 2 * n * self.channels * self.memory_size
+
+    def extra_repr(self) -> str:
+        return f"{self.channels}, memory_size={self.memory_size}, heads={self.heads}"
+
+
+class ExternalTransformer(nn.Module):
+    """TransLoc3D's external transformer: input projection (linear, BN, ReLU), EA layers in series,
+    then the concatenation of the projection and every layer's output projected to
+    ``out_channels`` (linear without bias, BN, ReLU)."""
+
+    def __init__(
+        self,
+        channels: int,
+        memory_sizes: Sequence[int],
+        heads: int,
+        out_channels: int,
+    ):
+        super().__init__()
+        if len(memory_sizes) < 1:
+            raise ValueError("the external transformer needs at least one attention layer")
+        self.input = linear_bn_relu(channels, channels)
+        self.layers = nn.ModuleList(ExternalAttention(channels, s, heads) for s in memory_sizes)
+        cat = channels * (len(memory_sizes) + 1)
+        self.output = linear_bn_relu(cat, out_channels)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        xs = [self.input(x)]
+        for layer in self.layers:
+            xs.append(layer(xs[-1]))
+        return self.output(x.replace(torch.cat([t.feats for t in xs], 1)))
