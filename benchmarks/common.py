@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from transloc3d.utils.runtime import release_free_memory
+
 REAL_SUBMAPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_submaps"
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -60,36 +62,6 @@ def _proc_status_kib(field: str) -> int | None:
     return None
 
 
-_M_MMAP_THRESHOLD = -3
-
-
-def _libc():
-    import ctypes
-    import ctypes.util
-
-    try:
-        return ctypes.CDLL(ctypes.util.find_library("c"))
-    except OSError:
-        return None
-
-
-def _trim() -> None:
-    """Give free heap pages back to the system, so that reusing them counts as new memory."""
-    libc = _libc()
-    if libc is not None and hasattr(libc, "malloc_trim"):
-        libc.malloc_trim(0)
-
-
-def exact_rss_mode() -> bool:
-    """Make the resident set track live memory: glibc then serves every allocation above 64 KiB
-    with its own mapping and returns it on free, so the RSS high-water mark is the peak of live
-    memory. It slows allocation down, so call it only after all timings. Linux/glibc only."""
-    libc = _libc()
-    if libc is None or not hasattr(libc, "mallopt"):
-        return False
-    return bool(libc.mallopt(_M_MMAP_THRESHOLD, 64 * 1024))
-
-
 def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | None:
     """Peak memory that one call of ``fn`` adds: the CUDA allocator's peak on GPU; on Linux CPUs
     the resident-set high-water mark (reset through /proc/self/clear_refs) above the RSS before,
@@ -101,7 +73,7 @@ def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | N
         fn()
         torch.cuda.synchronize(device)
         return (torch.cuda.max_memory_allocated(device) - before) / 2**20
-    _trim()
+    release_free_memory()
     try:
         Path("/proc/self/clear_refs").write_text("5")
     except OSError:

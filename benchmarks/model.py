@@ -25,7 +25,6 @@ from common import (  # noqa: E402
     RESULTS,
     batch_of,
     environment,
-    exact_rss_mode,
     gemm_peak_gflops,
     load_real_submaps,
     peak_memory_mib,
@@ -34,6 +33,7 @@ from common import (  # noqa: E402
 )
 from transloc3d.models import build_model, count_flops  # noqa: E402
 from transloc3d.sparse import collate  # noqa: E402
+from transloc3d.utils.runtime import exact_rss_mode, tune_allocator  # noqa: E402
 
 MODELS = ("transloc3d", "minkloc3d")
 TARGET = 0.35  # of the GEMM peak: TransLoc3D inference at batch 16
@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, help="JSON file (default benchmarks/results/model.json)")
     args = ap.parse_args(argv)
     device = torch.device(args.device)
+    # Both engines (and every model) are timed under the same allocator settings.
+    tune_allocator()
     batches = [1, 16] if args.quick else [1, 16, 64]
     train_batch = 8 if args.quick else 32
     # More repeats at small batches: a neighbour's burst on a shared machine weighs less.

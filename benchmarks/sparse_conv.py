@@ -23,7 +23,6 @@ from common import (  # noqa: E402
     RESULTS,
     batch_of,
     environment,
-    exact_rss_mode,
     gemm_peak_gflops,
     load_real_submaps,
     peak_memory_mib,
@@ -31,6 +30,7 @@ from common import (  # noqa: E402
     write_json,
 )
 from transloc3d.sparse import SparseConv3d, SparseTensor, collate  # noqa: E402
+from transloc3d.utils.runtime import exact_rss_mode, tune_allocator  # noqa: E402
 
 try:
     import spconv.pytorch as spconv
@@ -157,6 +157,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     device = torch.device(args.device)
+    # Both engines (and every model) are timed under the same allocator settings.
+    tune_allocator()
     clouds = load_real_submaps()
     batches = args.batches or ([1, 8] if args.quick else [1, 8, 32])
     peak = gemm_peak_gflops(device)

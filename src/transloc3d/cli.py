@@ -95,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from transloc3d.utils.runtime import tune_allocator
+
+    tune_allocator()
     try:
         return int(args.func(args) or 0)
     except (CLIError, FileNotFoundError, ValueError) as exc:
