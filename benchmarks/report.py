@@ -13,10 +13,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def sparse_conv_table(payload: dict) -> str:
-    env, summary = payload["environment"], payload["summary"]
     lines = [
-        f"`{env['command']}` — torch {env['torch']}, {env['threads']} threads, {env['device']}, "
-        f"fp32 GEMM peak {summary['gemm_peak_gflops']:.0f} GFLOP/s (measured in the same run)",
+        _header(payload),
         "",
         "| batch | layer | voxels in→out | pairs/out | map ms | fwd ms (map incl.) | spconv fwd ms "
         "| ours/spconv | fwd+bwd ms | fwd+bwd % of GEMM peak | peak MiB fwd / fwd+bwd |",
@@ -37,7 +35,46 @@ def sparse_conv_table(payload: dict) -> str:
     return "\n".join(lines)
 
 
-RENDERERS = {"sparse_conv": sparse_conv_table}
+def _header(payload: dict) -> str:
+    env, summary = payload["environment"], payload["summary"]
+    return (
+        f"`{env['command']}` — torch {env['torch']}, {env['threads']} threads, {env['device']}, "
+        f"fp32 GEMM peak {summary['gemm_peak_gflops']:.0f} GFLOP/s (measured in the same run)"
+    )
+
+
+def model_table(payload: dict) -> str:
+    lines = [
+        _header(payload),
+        "",
+        "| model | parameters | batch | clouds/s | GFLOP/cloud | GFLOP/s | % of GEMM peak "
+        "| peak memory added |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in payload["results"]:
+        if r["kind"] != "inference":
+            continue
+        lines.append(
+            f"| {r['model']} | {r['parameters'] / 1e6:.2f} M | {r['batch']} "
+            f"| {r['clouds_per_s']:.1f} | {r['gflop_per_cloud']:.2f} | {r['gflop_per_s']:.0f} "
+            f"| {r['pct_of_gemm_peak']:.1f} | {r['peak_mem_mib']:.0f} MiB |"
+        )
+    lines += [
+        "",
+        "| model | training step (forward, loss, backward, Adam) | batch | s/step "
+        "| clouds/s | peak memory added |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in payload["results"]:
+        if r["kind"] == "train":
+            lines.append(
+                f"| {r['model']} | | {r['batch']} | {r['step_s']:.2f} | {r['clouds_per_s']:.1f} "
+                f"| {r['peak_mem_mib']:.0f} MiB |"
+            )
+    return "\n".join(lines)
+
+
+RENDERERS = {"sparse_conv": sparse_conv_table, "model": model_table}
 
 
 def main(argv: list[str]) -> int:
