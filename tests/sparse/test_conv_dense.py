@@ -23,7 +23,7 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("method", ["pairs", "columns"])
+@pytest.mark.parametrize("method", [None, "pairs", "columns"])
 @pytest.mark.parametrize("in_stride", [1, 2])
 @pytest.mark.parametrize("k,s,d", CASES)
 def test_conv_matches_dense(k, s, d, in_stride, method):

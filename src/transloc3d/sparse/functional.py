@@ -167,4 +167,8 @@ def sparse_conv(
         raise ValueError(f"features have {x.shape[1]} channels, weight expects {weight.shape[1]}")
     if x.dtype != weight.dtype:
         raise TypeError(f"features are {x.dtype} but the weight is {weight.dtype}")
+    if not kmap.pairs and kmap.identity is not None and method is None:
+        # Only the centre offset (a 1^3 kernel, or isolated voxels): a plain GEMM, which
+        # autograd differentiates without the map machinery.
+        return x @ weight[kmap.identity]
     return _SparseConvFunction.apply(x.contiguous(), weight.contiguous(), kmap, method)
