@@ -6,10 +6,16 @@ python benchmarks/report.py [sparse_conv.json ...]
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _one_thread(r: dict) -> str:
+    t = r.get("spconv_forward_1thread_ms")
+    return "—" if t is None else f"{t:.2f} ({r['ratio_forward_vs_spconv_1thread']:.2f})"
 
 
 def sparse_conv_table(payload: dict) -> str:
@@ -17,8 +23,9 @@ def sparse_conv_table(payload: dict) -> str:
         _header(payload),
         "",
         "| batch | layer | voxels in→out | pairs/out | map ms | fwd ms (map incl.) | spconv fwd ms "
-        "| ours/spconv | fwd+bwd ms | fwd+bwd % of GEMM peak | peak MiB fwd / fwd+bwd |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ours/spconv | spconv 1-thread ms (ours/it) | fwd+bwd ms | fwd+bwd % of GEMM peak "
+        "| peak MiB fwd / fwd+bwd |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in payload["results"]:
         sp = r.get("spconv_forward_ms")
@@ -29,6 +36,7 @@ def sparse_conv_table(payload: dict) -> str:
             f"| {r['batch']} | {r['layer']} | {r['voxels_in']}→{r['voxels_out']} "
             f"| {r['pairs_per_output']:.1f} | {r['map_ms']:.2f} | {r['forward_ms']:.2f} "
             f"| {'—' if sp is None else f'{sp:.2f}'} | {'—' if ratio is None else f'{ratio:.2f}'} "
+            f"| {_one_thread(r)} "
             f"| {r['forward_backward_ms']:.2f} | {r['forward_backward_pct_of_gemm_peak']:.1f} "
             f"| {mem_s} |"
         )
@@ -77,7 +85,26 @@ def model_table(payload: dict) -> str:
 RENDERERS = {"sparse_conv": sparse_conv_table, "model": model_table}
 
 
+def update_readme(readme: Path) -> None:
+    """Replace every ``<!-- BEGIN name ... -->`` ... ``<!-- END name -->`` block of the README
+    with the table rendered from ``benchmarks/results/name.json``."""
+    from transloc3d.utils.io import atomic_write_text
+
+    text = readme.read_text()
+    pattern = re.compile(r"(<!-- BEGIN (\w+)[^>]*-->\n)(.*?)(\n<!-- END \2 -->)", re.S)
+
+    def render(m: re.Match) -> str:
+        payload = json.loads((RESULTS / f"{m.group(2)}.json").read_text())
+        return m.group(1) + RENDERERS[payload["benchmark"]](payload) + m.group(4)
+
+    atomic_write_text(readme, pattern.sub(render, text))
+    print(f"updated {readme}")
+
+
 def main(argv: list[str]) -> int:
+    if argv[:1] == ["--readme"]:
+        update_readme(Path(argv[1]))
+        return 0
     files = [Path(a) for a in argv] or sorted(RESULTS.glob("*.json"))
     for f in files:
         payload = json.loads(f.read_text())

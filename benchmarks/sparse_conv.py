@@ -146,6 +146,15 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
         a, b = sp_fwd().features, sp_fwd().features
         # spconv's CPU scatter-add races between threads: two identical calls differ.
         row["spconv_run_to_run_max_abs_diff"] = float((a - b).abs().max())
+        if device.type == "cpu":
+            # On one thread spconv's CPU forward is deterministic (and correct): time it too.
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                row["spconv_forward_1thread_ms"] = timeit(sp_fwd, device, reps) * 1e3
+            finally:
+                torch.set_num_threads(threads)
+            row["ratio_forward_vs_spconv_1thread"] = t_fwd * 1e3 / row["spconv_forward_1thread_ms"]
     return row, memory
 
 
