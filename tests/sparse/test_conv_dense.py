@@ -120,3 +120,28 @@ def test_kernel_map_built_once_per_coordinate_set():
     # Two strided convs on the same voxels share the output set (needed for transposed convs).
     a, b = SparseConv3d(3, 3, 2, 2), SparseConv3d(3, 3, 2, 2)
     assert a(x).cset is b(x).cset
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("k,s,d", [(3, 1, 1), (5, 1, 2), (2, 2, 1), (3, 2, 1)])
+def test_cuda_matches_cpu(k, s, d):
+    """The same code on the GPU: outputs and gradients equal the CPU engine's."""
+    x = random_batch(seed=k + s + d)
+    conv = SparseConv3d(3, 4, k, stride=s, dilation=d).double()
+    feats = x.feats.clone().requires_grad_(True)
+    y = conv(x.replace(feats))
+    conv_gpu = SparseConv3d(3, 4, k, stride=s, dilation=d).double().cuda()
+    conv_gpu.load_state_dict(conv.state_dict())
+    feats_gpu = x.feats.cuda().requires_grad_(True)
+    y_gpu = conv_gpu(SparseTensor(x.coords.cuda(), feats_gpu))
+    got = {tuple(c): f for c, f in zip(y_gpu.coords.cpu().tolist(), y_gpu.feats.detach().cpu())}
+    for c, f in zip(y.coords.tolist(), y.feats.detach()):
+        torch.testing.assert_close(got[tuple(c)], f, rtol=1e-9, atol=1e-9)
+    probe = torch.randn(len(y), 4, dtype=torch.float64)
+    (y.feats * probe).sum().backward()
+    order = {c: i for i, c in enumerate(map(tuple, y_gpu.coords.cpu().tolist()))}
+    perm = torch.tensor([order[tuple(c)] for c in y.coords.tolist()])
+    probe_gpu = torch.empty_like(probe)
+    probe_gpu[perm] = probe
+    (y_gpu.feats * probe_gpu.cuda()).sum().backward()
+    torch.testing.assert_close(conv_gpu.weight.grad.cpu(), conv.weight.grad, rtol=1e-9, atol=1e-9)
