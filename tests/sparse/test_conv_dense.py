@@ -145,3 +145,15 @@ def test_cuda_matches_cpu(k, s, d):
     probe_gpu[perm] = probe
     (y_gpu.feats * probe_gpu.cuda()).sum().backward()
     torch.testing.assert_close(conv_gpu.weight.grad.cpu(), conv.weight.grad, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("k,s", [(3, 1), (5, 1), (3, 2)])
+def test_search_fallback_matches_dense(monkeypatch, k, s):
+    """Coordinate ranges too large for the grid tables fall back to binary search."""
+    monkeypatch.setattr(km, "GRID_BUDGET", 16)
+    x = random_batch(seed=21 + k)
+    conv = SparseConv3d(3, 4, k, stride=s).double()
+    assert km.build_grid(x.cset, x.cset, k, 1, 1) is None
+    y = conv(x)
+    ref = dense_conv(x, conv.weight.detach(), k, s, 1, y.coords)
+    torch.testing.assert_close(y.feats, ref, rtol=1e-6, atol=1e-6)
