@@ -3,8 +3,9 @@
 Two ways to evaluate ``out[o] = sum over pairs (i, o, k) of x[i] @ W[k]``, chosen per call by a
 cost estimate:
 
-* pairs: per kernel offset, one gather (``index_select``), one GEMM and one scatter-add into
-  reused work buffers. Cost grows with the number of pairs; the default for wide features.
+* pairs: per kernel offset, one gather (``index_select``) and one GEMM into reused work buffers,
+  and one ``scatter_add_`` per run of offsets (:meth:`KernelMap.scatter_chunks`). Cost grows
+  with the number of pairs; the default for wide features.
 * columns: an im2col matrix (n_out, kernel_volume * C_in) filled from the map, then one GEMM.
   Cost grows with n_out * kernel_volume; wins when C_in is small (the first convolution, 1 -> 64,
   whose pairs would each scatter a 64-wide row to multiply a single number).
