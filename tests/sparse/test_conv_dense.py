@@ -32,6 +32,9 @@ def test_conv_matches_dense(k, s, d, in_stride, method):
     conv = SparseConv3d(3, 4, k, stride=s, dilation=d).double()
     feats = x.feats.clone().requires_grad_(True)
     out_set, kmap = conv.kernel_map(x)
+    if method == "pairs" and isinstance(kmap, km.NeighborTable):
+        # Few input channels: the layer's own map is the dense table; the pairs need theirs.
+        kmap = km.submanifold_map(x.cset, k, d)
     y = SparseTensor(out_set, sparse_conv(feats, conv.weight, kmap, method=method))
     assert y.stride == in_stride * s
     if s == 1:
@@ -147,13 +150,31 @@ def test_cuda_matches_cpu(k, s, d):
     torch.testing.assert_close(conv_gpu.weight.grad.cpu(), conv.weight.grad, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("cin", [3, 8])  # the neighbour table and the pairs map
 @pytest.mark.parametrize("k,s", [(3, 1), (5, 1), (3, 2)])
-def test_search_fallback_matches_dense(monkeypatch, k, s):
+def test_search_fallback_matches_dense(monkeypatch, k, s, cin):
     """Coordinate ranges too large for the grid tables fall back to binary search."""
     monkeypatch.setattr(km, "GRID_BUDGET", 16)
-    x = random_batch(seed=21 + k)
-    conv = SparseConv3d(3, 4, k, stride=s).double()
+    x = random_batch(seed=21 + k, channels=cin)
+    conv = SparseConv3d(cin, 4, k, stride=s).double()
     assert km.build_grid(x.cset, x.cset, k, 1, 1) is None
     y = conv(x)
     ref = dense_conv(x, conv.weight.detach(), k, s, 1, y.coords)
     torch.testing.assert_close(y.feats, ref, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("k,d,in_stride", [(3, 1, 1), (5, 1, 2), (3, 2, 1), (5, 2, 2)])
+def test_grid_neighbor_table_equals_pairs_map(k, d, in_stride):
+    """The windowed table built from the grid lists exactly the pairs of the pairs map."""
+    x = random_batch(seed=5 * k + d, stride=in_stride)
+    grid_table = km.submanifold_table(x.cset, k, d)
+    assert isinstance(grid_table, km.GridNeighborTable)
+    pairs_table = km.submanifold_map(x.cset, k, d).neighbor_table(k**3)
+    assert torch.equal(grid_table.table, pairs_table.table)
+    assert (
+        grid_table.num_pairs == pairs_table.num_pairs == km.submanifold_map(x.cset, k, d).num_pairs
+    )
+    feats = torch.randn(len(x), 3, dtype=torch.float64)
+    torch.testing.assert_close(grid_table.columns(feats), pairs_table.columns(feats))
+    cols = torch.randn(len(x), k**3 * 3, dtype=torch.float64)
+    torch.testing.assert_close(grid_table.add_columns(cols), pairs_table.add_columns(cols))

@@ -56,10 +56,13 @@ def test_gradients_match_finite_differences():
     x = random_batch(seed=4, sizes=(12, 1, 5), box=3, channels=2)
     for k, s in ((3, 1), (2, 2), (3, 2)):
         conv = SparseConv3d(2, 3, k, stride=s).double()
-        _, kmap = conv.kernel_map(x)
+        _, layer_map = conv.kernel_map(x)  # the dense neighbour table for (3, 1)
+        kmap = km.submanifold_map(x.cset, k, 1) if s == 1 else layer_map
         feats = x.feats.clone().requires_grad_(True)
         weight = conv.weight.detach().clone().requires_grad_(True)
-        for method in ("pairs", "columns"):
+        bias = torch.randn(3, dtype=torch.float64, requires_grad=True)
+        for m, method in ((kmap, "pairs"), (kmap, "columns"), (layer_map, None)):
             assert torch.autograd.gradcheck(
-                lambda f, w, m=kmap, how=method: sparse_conv(f, w, m, how), (feats, weight)
+                lambda f, w, b, m=m, how=method: sparse_conv(f, w, m, how, bias=b),
+                (feats, weight, bias),
             )

@@ -9,13 +9,14 @@ import torch
 from torch import nn
 
 from transloc3d.modules.segments import cloud_spans, inverse_order
-from transloc3d.sparse import BatchNorm, Linear, ReLU, SparseTensor
+from transloc3d.sparse import BatchNorm, Linear, ReLU, SparseSequential, SparseTensor
+from transloc3d.sparse.nn import linear_norm
 
 
-def linear_bn_relu(in_channels: int, out_channels: int) -> nn.Sequential:
+def linear_bn_relu(in_channels: int, out_channels: int) -> SparseSequential:
     """Per-voxel linear map (no bias), BN, ReLU: the transformer's projections."""
-    return nn.Sequential(
-        Linear(in_channels, out_channels, bias=False), BatchNorm(out_channels), ReLU()
+    return SparseSequential(
+        Linear(in_channels, out_channels, bias=False), BatchNorm(out_channels), ReLU(inplace=True)
     )
 
 
@@ -85,7 +86,7 @@ class ExternalAttention(nn.Module):
         if order is not None:
             out = out.index_select(1, inverse_order(order))
         out = out.transpose(0, 1).reshape(n, self.channels)
-        offset = torch.relu(self.norm(self.transform(out - x.feats)))
+        offset = torch.relu(linear_norm(self.transform, self.norm, out - x.feats))
         return x.replace(x.feats + offset)
 
     def flop_count(self, args, output) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from torch import nn
 
 from transloc3d.modules.eca import ECA
-from transloc3d.sparse import BatchNorm, SparseConv3d, SparseTensor
+from transloc3d.sparse import BatchNorm, SparseConv3d, SparseSequential, SparseTensor, conv_norm
 
 
 class BasicBlock(nn.Module):
@@ -21,13 +21,13 @@ class BasicBlock(nn.Module):
         self.eca = ECA(out_channels) if eca else None
         self.downsample = None
         if in_channels != out_channels:
-            self.downsample = nn.Sequential(
+            self.downsample = SparseSequential(
                 SparseConv3d(in_channels, out_channels, 1), BatchNorm(out_channels)
             )
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        out = self.norm1(self.conv1(x))
-        out = self.norm2(self.conv2(out.replace(out.feats.relu())))
+        out = conv_norm(self.conv1, self.norm1, x)
+        out = conv_norm(self.conv2, self.norm2, out.replace(out.feats.relu()))
         if self.eca is not None:
             out = self.eca(out)
         residual = x if self.downsample is None else self.downsample(x)

@@ -13,7 +13,9 @@ from transloc3d.sparse.nn import (
     ReLU,
     SparseConv3d,
     SparseConvTranspose3d,
+    SparseSequential,
     conv_bn_relu,
+    conv_norm,
 )
 from transloc3d.sparse.quantize import collate, quantize
 from transloc3d.sparse.tensor import SparseTensor
@@ -27,9 +29,11 @@ __all__ = [
     "ReLU",
     "SparseConv3d",
     "SparseConvTranspose3d",
+    "SparseSequential",
     "SparseTensor",
     "collate",
     "conv_bn_relu",
+    "conv_norm",
     "kernel_offsets",
     "quantize",
     "sparse_conv",

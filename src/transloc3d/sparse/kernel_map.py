@@ -57,18 +57,24 @@ class KernelMap:
     max_group: int = field(init=False)
     _chunks: dict = field(init=False, default_factory=dict, repr=False)
     _transposed: KernelMap | None = field(init=False, default=None, repr=False)
+    _table: NeighborTable | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self):
         self.pairs = [p for p in self.pairs if p[1].numel() > 0]
         self.max_group = max((p[1].numel() for p in self.pairs), default=0)
 
-    def scatter_chunks(
-        self, side: int, limit: int = 1 << 16
-    ) -> list[tuple[int, int, torch.Tensor]]:
-        """Consecutive runs of groups holding at most ``limit`` pairs (or one group), each with
-        the concatenated rows of ``side`` (1: inputs, 2: outputs) of its pairs. Scattering a
-        run's results in one ``scatter_add_`` beats one ``index_add_`` per group, while a run's
-        buffer stays small enough for the cache. Cached."""
+    def segment_chunks(
+        self, side: int, limit: int = 1 << 19
+    ) -> list[tuple[int, int, torch.Tensor, torch.Tensor]]:
+        """Runs of consecutive groups holding at most ``limit`` pairs (or one group), each with
+        the plan of a segment sum over the rows of ``side`` (1: inputs, 2: outputs): the run's
+        pair positions ordered by that row (stable, so by group within a row) and the offset of
+        every row's segment, as ``embedding_bag`` takes them. Cached.
+
+        Why: summing each row's products with one ``embedding_bag`` reads every product once and
+        writes every row once, about 2.5x faster on CPU than ``scatter_add_`` / ``index_add_``,
+        which read-modify-write the destination row for every pair. ``limit`` bounds the product
+        buffer of a run."""
         key = (side, limit)
         if key not in self._chunks:
             runs, start, n = [], 0, 0
@@ -79,9 +85,16 @@ class KernelMap:
                 n += p[1].numel()
             if n:
                 runs.append((start, len(self.pairs)))
-            self._chunks[key] = [
-                (a, b, torch.cat([self.pairs[g][side] for g in range(a, b)])) for a, b in runs
-            ]
+            n_rows = self.n_in if side == 1 else self.n_out
+            chunks = []
+            for a, b in runs:
+                rows = torch.cat([self.pairs[g][side] for g in range(a, b)])
+                # int32 keys sort about twice as fast; row counts are far below 2^31.
+                order = torch.argsort(rows.to(torch.int32), stable=True)
+                counts = torch.bincount(rows, minlength=n_rows)
+                offsets = torch.cumsum(counts, 0) - counts
+                chunks.append((a, b, order, offsets))
+            self._chunks[key] = chunks
         return self._chunks[key]
 
     @property
@@ -94,6 +107,22 @@ class KernelMap:
         """Iterate over (weight row, input rows, output rows)."""
         return iter(self.pairs)
 
+    def neighbor_table(self, kernel_volume: int) -> NeighborTable:
+        """The same map as a dense :class:`NeighborTable` of ``kernel_volume`` weight rows (for
+        the columns evaluation). Cached."""
+        if self._table is None or self._table.kernel_volume != kernel_volume:
+            kv = kernel_volume
+            table = torch.full((self.n_out, kv), -1, dtype=torch.int32, device=self._device())
+            if self.identity is not None:
+                table[:, self.identity] = torch.arange(self.n_out, dtype=torch.int32)
+            for w, rows_in, rows_out in self.pairs:
+                table[rows_out, w] = rows_in.to(torch.int32)
+            self._table = NeighborTable(table, self.n_in)
+        return self._table
+
+    def _device(self):
+        return self.pairs[0][1].device if self.pairs else torch.device("cpu")
+
     def transposed(self) -> KernelMap:
         """The same pairs with input and output swapped (for transposed convolutions and input
         gradients). Cached."""
@@ -104,6 +133,85 @@ class KernelMap:
             t._transposed = self
             self._transposed = t
         return self._transposed
+
+
+class NeighborTable:
+    """A kernel map in dense form: ``table[o, k]`` is the input row that output row o sees
+    through weight row k, or -1. The columns (im2col) evaluation gathers straight from it.
+    """
+
+    def __init__(self, table: torch.Tensor, n_in: int):
+        self.n_in = n_in
+        self.n_out, self.kernel_volume = table.shape
+        #: ``table + 1``, flat: the row of ``cat([zeros(1, C), x])`` to gather (0 where absent).
+        self.gather_rows = (table + 1).view(-1)
+        self._num_pairs: int | None = None
+
+    @property
+    def table(self) -> torch.Tensor:
+        """(n_out, kernel_volume) input rows, -1 where absent."""
+        return (self.gather_rows - 1).view(self.n_out, self.kernel_volume)
+
+    @property
+    def num_pairs(self) -> int:
+        """Number of (input, output) pairs."""
+        if self._num_pairs is None:
+            self._num_pairs = int((self.table >= 0).sum())
+        return self._num_pairs
+
+    def columns(self, x: torch.Tensor) -> torch.Tensor:
+        """(n_out, kernel_volume * C) im2col matrix of the (n_in, C) rows ``x`` (0 where absent)."""
+        padded = torch.cat([x.new_zeros(1, x.shape[1]), x])
+        cols = padded.index_select(0, self.gather_rows)
+        return cols.view(self.n_out, self.kernel_volume * x.shape[1])
+
+    def add_columns(self, cols: torch.Tensor) -> torch.Tensor:
+        """The adjoint of :meth:`columns`: (n_in, C) sums of every row's entries in ``cols``."""
+        c = cols.shape[1] // self.kernel_volume
+        padded = cols.new_zeros(self.n_in + 1, c)
+        return padded.index_add_(0, self.gather_rows, cols.reshape(-1, c))[1:]
+
+
+class GridNeighborTable(NeighborTable):
+    """A :class:`NeighborTable` kept as the grid's z windows: (n_out, k^2) window starts
+    instead of (n_out, k^3) rows. The columns are gathered as whole k-cell windows of a cell
+    array filled with the features: k times fewer, longer gathers, and no row table to build
+    (for the first convolution, 1 -> 64 at full resolution, 3x faster than the row table)."""
+
+    def __init__(self, grid: _Grid):
+        self.grid = grid
+        self.n_in = len(grid.slots)
+        self.n_out = grid.n_out
+        self.kernel_volume = grid.k**3
+        self.starts = grid.starts(list(range(grid.k**2)), out_major=True).view(-1).long()
+        self._num_pairs = None
+
+    @property
+    def table(self) -> torch.Tensor:
+        return (
+            self.grid.lookup(list(range(self.grid.k**2)))
+            .permute(1, 0, 2)
+            .reshape(self.n_out, self.kernel_volume)
+        )
+
+    @property
+    def gather_rows(self) -> torch.Tensor:
+        return (self.table + 1).view(-1)
+
+    def _cells(self, x: torch.Tensor) -> torch.Tensor:
+        cells = x.new_zeros(self.grid.n_cells, x.shape[1])
+        return cells.index_copy_(0, self.grid.slots, x)
+
+    def columns(self, x: torch.Tensor) -> torch.Tensor:
+        cols = self.grid.windows(self._cells(x)).index_select(0, self.starts)
+        return cols.view(self.n_out, self.kernel_volume * x.shape[1])
+
+    def add_columns(self, cols: torch.Tensor) -> torch.Tensor:
+        g = self.grid
+        c = cols.shape[1] // self.kernel_volume
+        cells = (self.starts[:, None] + torch.arange(g.k, device=cols.device) * g.dilation).view(-1)
+        grad = cols.new_zeros(g.n_cells, c).index_add_(0, cells, cols.reshape(-1, c))
+        return grad.index_select(0, g.slots)
 
 
 def _pairs_of_row(row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -141,6 +249,76 @@ def _grid_extent(src: CoordinateSet, dst: CoordinateSet, unit: int, pad: int):
     return lo, [int(e) for e in ext]
 
 
+class _Grid:
+    """The grid builder's tables for looking up the inputs of ``dst``'s voxels in ``src``.
+
+    ``column_table`` numbers the occupied (batch, x, y) columns of ``src``; each numbered column
+    owns ``ez`` consecutive cells (one per z) of a cell array, plus one all-empty column that
+    answers every look-up into an unoccupied column. ``slots`` is the cell of every input row;
+    ``starts(xy)`` the first cell of every output's k-cell z window in each (x, y) column
+    offset. Build with :meth:`make`, which returns ``None`` beyond :data:`GRID_BUDGET`.
+    """
+
+    @classmethod
+    def make(cls, src: CoordinateSet, dst: CoordinateSet, k: int, dilation: int, unit: int):
+        axis = kernel_axis_offsets(k)
+        pad = max(abs(axis[0]), abs(axis[-1])) * dilation
+        lo, (ex, ey, ez) = _grid_extent(src, dst, unit, pad)
+        n_batch = max(src.batch_size, dst.batch_size)
+        if n_batch * ex * ey > GRID_BUDGET:
+            return None
+
+        def grid_pos(coords: torch.Tensor):
+            u = torch.div(coords[:, 1:].to(torch.int64) - lo, unit, rounding_mode="floor") + pad
+            return (coords[:, 0].to(torch.int64) * ex + u[:, 0]) * ey + u[:, 1], u[:, 2]
+
+        # Occupied columns of the input, in key order: sorted keys make equal columns adjacent.
+        scol, sz = grid_pos(src.coords[src.perm])
+        ucols, col_id = torch.unique_consecutive(scol, return_inverse=True)
+        n_cols = ucols.numel()
+        if (n_cols + 1) * ez > GRID_BUDGET:
+            return None
+        g = cls()
+        g.k, g.dilation, g.axis, g.ey, g.ez = k, dilation, axis, ey, ez
+        g.n_cells = (n_cols + 1) * ez
+        g.n_out = len(dst)
+        # Tables fit int32 (both are below GRID_BUDGET entries), which halves their traffic.
+        g.column_table = torch.full(
+            (n_batch * ex * ey,), n_cols, dtype=torch.int32, device=src.device
+        )
+        g.column_table[ucols] = torch.arange(n_cols, device=src.device, dtype=torch.int32)
+        g.slots = torch.empty(len(src), dtype=torch.int64, device=src.device)
+        g.slots[src.perm] = col_id * ez + sz
+        dcol, dz = grid_pos(dst.coords)
+        g.dcol = dcol.to(torch.int32)
+        g.dz = (dz + axis[0] * dilation).to(torch.int32)
+        return g
+
+    def starts(self, xy: list[int], out_major: bool = False) -> torch.Tensor:
+        """(n_xy, n_out) (or (n_out, n_xy)) first cells of the z windows."""
+        a, k = self.axis, self.k
+        steps = [(a[c // k] * self.ey + a[c % k]) * self.dilation for c in xy]
+        steps = torch.tensor(steps, dtype=torch.int32, device=self.dcol.device)
+        if out_major:
+            return (
+                self.column_table[self.dcol[:, None] + steps].mul_(self.ez).add_(self.dz[:, None])
+            )
+        return self.column_table[self.dcol + steps[:, None]].mul_(self.ez).add_(self.dz)
+
+    def windows(self, cells: torch.Tensor) -> torch.Tensor:
+        """View of ``cells`` (n_cells, ...) whose row s is the window cells[s + j * dilation]."""
+        size = (self.n_cells - (self.k - 1) * self.dilation, self.k, *cells.shape[1:])
+        inner = cells.stride()[1:]
+        return cells.as_strided(size, (cells.stride(0), self.dilation * cells.stride(0), *inner))
+
+    def lookup(self, xy: list[int]) -> torch.Tensor:
+        """(n_xy, n_out, k): the input row at every z offset of those columns, or -1."""
+        rows = torch.full((self.n_cells,), -1, dtype=torch.int32, device=self.dcol.device)
+        rows[self.slots] = torch.arange(len(self.slots), dtype=torch.int32, device=rows.device)
+        found = self.windows(rows).index_select(0, self.starts(xy).view(-1))
+        return found.view(len(xy), self.n_out, self.k)
+
+
 def build_grid(
     src: CoordinateSet,
     dst: CoordinateSet,
@@ -155,38 +333,10 @@ def build_grid(
     offsets are ``kernel_axis_offsets * dilation``. ``weight_rows`` restricts the offsets looked
     up (default: all).
     """
+    grid = _Grid.make(src, dst, kernel_size, dilation, unit)
+    if grid is None:
+        return None
     k = kernel_size
-    axis = kernel_axis_offsets(k)
-    pad = max(abs(axis[0]), abs(axis[-1])) * dilation
-    lo, (ex, ey, ez) = _grid_extent(src, dst, unit, pad)
-    n_batch = max(src.batch_size, dst.batch_size)
-    if n_batch * ex * ey > GRID_BUDGET:
-        return None
-    dev = src.device
-
-    def grid_pos(coords: torch.Tensor):
-        u = torch.div(coords[:, 1:].to(torch.int64) - lo, unit, rounding_mode="floor") + pad
-        col = (coords[:, 0].to(torch.int64) * ex + u[:, 0]) * ey + u[:, 1]
-        return col, u[:, 2]
-
-    # Occupied columns of the input, in key order: sorted keys make equal columns adjacent.
-    scol, sz = grid_pos(src.coords[src.perm])
-    ucols, col_id = torch.unique_consecutive(scol, return_inverse=True)
-    n_cols = ucols.numel()
-    if (n_cols + 1) * ez > GRID_BUDGET:
-        return None
-    # Tables fit int32 (both are below GRID_BUDGET entries), which halves their traffic.
-    column_table = torch.full((n_batch * ex * ey,), n_cols, dtype=torch.int32, device=dev)
-    column_table[ucols] = torch.arange(n_cols, device=dev, dtype=torch.int32)
-    # One extra all-empty column (row n_cols) answers every look-up into an unoccupied column.
-    zgrid = torch.full(((n_cols + 1) * ez,), -1, dtype=torch.int32, device=dev)
-    zgrid[col_id * ez + sz] = src.perm.to(torch.int32)
-    # Row s of this view is the k-voxel z window zgrid[s + j * dilation], j = 0..k-1.
-    windows = zgrid.as_strided((zgrid.numel() - (k - 1) * dilation, k), (1, dilation))
-
-    dcol, dz = grid_pos(dst.coords)
-    dcol = dcol.to(torch.int32)
-    dz = (dz + axis[0] * dilation).to(torch.int32)
     n_out = len(dst)
     rows = list(range(k**3)) if weight_rows is None else sorted(weight_rows)
     wanted = set(rows)
@@ -198,14 +348,11 @@ def build_grid(
     pairs = []
     for b0 in range(0, len(xy_all), block):
         xy = xy_all[b0 : b0 + block]
-        steps = [(axis[c // k] * ey + axis[c % k]) * dilation for c in xy]
-        steps = torch.tensor(steps, dtype=torch.int32, device=dev)
-        start = column_table[dcol[None, :] + steps[:, None]].mul_(ez).add_(dz)  # (n_xy, n_out)
         # (k, n_xy * n_out): for every z offset, the input row each look-up finds, or -1.
-        table = windows.index_select(0, start.view(-1)).t().contiguous()
+        table = grid.lookup(xy).permute(2, 0, 1).reshape(k, -1).contiguous()
         flat = (table >= 0).view(-1).nonzero().squeeze(1)
         n_groups = k * len(xy)
-        bounds = torch.arange(n_out, n_groups * n_out, n_out, device=dev)
+        bounds = torch.arange(n_out, n_groups * n_out, n_out, device=table.device)
         cuts = torch.searchsorted(flat, bounds)
         ins = torch.tensor_split(table.view(-1)[flat].to(torch.int64), cuts)
         outs = torch.tensor_split(flat.remainder_(n_out), cuts)
@@ -215,6 +362,20 @@ def build_grid(
             if w in wanted:
                 pairs.append((w, ins[g], outs[g]))
     return KernelMap(pairs, len(src), len(dst))
+
+
+def submanifold_table(cset: CoordinateSet, kernel_size: int, dilation: int) -> NeighborTable:
+    """:class:`NeighborTable` of a stride-1 odd kernel on ``cset``, straight from the grid (from
+    the pairs map when the grid does not fit). Cached on ``cset``."""
+    key = ("table", kernel_size, dilation)
+    if key not in cset.cache:
+        grid = _Grid.make(cset, cset, kernel_size, dilation, cset.stride)
+        if grid is None:
+            table = submanifold_map(cset, kernel_size, dilation).neighbor_table(kernel_size**3)
+        else:
+            table = GridNeighborTable(grid)
+        cset.cache[key] = table
+    return cset.cache[key]
 
 
 def _map(src, dst, kernel_size, dilation, weight_rows=None) -> KernelMap:

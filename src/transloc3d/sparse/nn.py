@@ -15,6 +15,11 @@ from transloc3d.sparse import kernel_map as km
 from transloc3d.sparse.functional import sparse_conv
 from transloc3d.sparse.tensor import SparseTensor
 
+#: Up to this many input channels a stride-1 convolution runs the columns (im2col) evaluation
+#: from a dense neighbour table: one gather and one GEMM beat a gather, a GEMM and a sum of
+#: 64-wide rows per pair when each pair multiplies only a few numbers (the first layer, 1 -> 64).
+COLUMNS_MAX_CHANNELS = 4
+
 
 class SparseConv3d(nn.Module):
     """3D convolution on sparse voxels with MinkowskiEngine semantics.
@@ -64,9 +69,14 @@ class SparseConv3d(nn.Module):
         return km.kernel_offsets(self.kernel_size)
 
     def kernel_map(self, x: SparseTensor):
-        """Output coordinate set and kernel map for input ``x`` (cached on its voxels)."""
+        """Output coordinate set and kernel map for input ``x`` (cached on its voxels): a
+        :class:`~transloc3d.sparse.kernel_map.NeighborTable` for a stride-1 odd kernel on at
+        most :data:`COLUMNS_MAX_CHANNELS` input channels, a ``KernelMap`` otherwise."""
         if self.stride == 1:
-            return x.cset, km.submanifold_map(x.cset, self.kernel_size, self.dilation)
+            k = self.kernel_size
+            if k > 1 and k % 2 == 1 and self.in_channels <= COLUMNS_MAX_CHANNELS:
+                return x.cset, km.submanifold_table(x.cset, k, self.dilation)
+            return x.cset, km.submanifold_map(x.cset, k, self.dilation)
         return km.strided_map(x.cset, self.kernel_size, self.stride, self.dilation)
 
     def _check_input(self, x) -> None:
@@ -79,12 +89,20 @@ class SparseConv3d(nn.Module):
             )
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        return self._convolve(x, self.weight, self.bias)
+
+    def forward_affine(
+        self, x: SparseTensor, scale: torch.Tensor, shift: torch.Tensor, *args
+    ) -> SparseTensor:
+        """``forward(x) * scale + shift`` per output channel, with the affine map folded into
+        the weight and bias (how an eval-mode BatchNorm after the layer costs nothing)."""
+        bias = shift if self.bias is None else torch.addcmul(shift, self.bias, scale)
+        return self._convolve(x, self.weight * scale, bias, *args)
+
+    def _convolve(self, x: SparseTensor, weight, bias) -> SparseTensor:
         self._check_input(x)
         out_set, kmap = self.kernel_map(x)
-        y = sparse_conv(x.feats, self.weight, kmap)
-        if self.bias is not None:
-            y = y + self.bias
-        return SparseTensor(out_set, y)
+        return SparseTensor(out_set, sparse_conv(x.feats, weight, kmap, bias=bias))
 
     def extra_repr(self) -> str:
         return (
@@ -107,6 +125,9 @@ class SparseConvTranspose3d(SparseConv3d):
         super().__init__(in_channels, out_channels, kernel_size, stride, dilation, bias)
 
     def forward(self, x: SparseTensor, out_coords: SparseTensor | None = None) -> SparseTensor:
+        return self._convolve(x, self.weight, self.bias, out_coords)
+
+    def _convolve(self, x, weight, bias, out_coords: SparseTensor | None = None) -> SparseTensor:
         self._check_input(x)
         fine = out_coords.cset if out_coords is not None else x.cset.parent
         if fine is None:
@@ -117,10 +138,7 @@ class SparseConvTranspose3d(SparseConv3d):
                 f"input stride {x.stride}"
             )
         kmap = km.transposed_map(x.cset, fine, self.kernel_size, self.stride, self.dilation)
-        y = sparse_conv(x.feats, self.weight, kmap)
-        if self.bias is not None:
-            y = y + self.bias
-        return SparseTensor(fine, y)
+        return SparseTensor(fine, sparse_conv(x.feats, weight, kmap, bias=bias))
 
 
 class _FeatureWrapper(nn.Module):
@@ -141,6 +159,10 @@ class BatchNorm(_FeatureWrapper):
     def __init__(self, num_features: int, eps: float = 1e-5, momentum: float = 0.1):
         super().__init__(nn.BatchNorm1d(num_features, eps=eps, momentum=momentum))
 
+    def affine(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """See :func:`batchnorm_affine`."""
+        return batchnorm_affine(self.module)
+
 
 class ReLU(_FeatureWrapper):
     def __init__(self, inplace: bool = False):
@@ -153,6 +175,65 @@ class Linear(_FeatureWrapper):
     def __init__(self, in_features: int, out_features: int, bias: bool = True):
         super().__init__(nn.Linear(in_features, out_features, bias=bias))
 
+    def forward_affine(self, x: SparseTensor, scale: torch.Tensor, shift: torch.Tensor):
+        """``forward(x) * scale + shift`` in one GEMM (see :meth:`SparseConv3d.forward_affine`)."""
+        return x.replace(linear_affine(self.module, x.feats, scale, shift))
+
+
+def batchnorm_affine(bn: nn.modules.batchnorm._BatchNorm):
+    """``(scale, shift)`` with ``bn(y) == y * scale + shift``, or ``None`` when ``bn`` is not a
+    fixed affine map (training mode, or no running statistics)."""
+    if bn.training or bn.running_mean is None or bn.running_var is None:
+        return None
+    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shift = -bn.running_mean * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias
+    return scale, shift
+
+
+def linear_affine(linear: nn.Linear, x: torch.Tensor, scale, shift) -> torch.Tensor:
+    """``linear(x) * scale + shift`` as one GEMM with the affine map folded in."""
+    bias = shift if linear.bias is None else torch.addcmul(shift, linear.bias, scale)
+    return torch.addmm(bias, x, (linear.weight * scale[:, None]).t())
+
+
+def linear_norm(linear: nn.Linear, norm: nn.modules.batchnorm._BatchNorm, x: torch.Tensor):
+    """``norm(linear(x))`` on dense rows, the BN folded into the GEMM when it is affine."""
+    fold = batchnorm_affine(norm)
+    return norm(linear(x)) if fold is None else linear_affine(linear, x, *fold)
+
+
+def conv_norm(layer: nn.Module, norm: nn.Module, x: SparseTensor, *args) -> SparseTensor:
+    """``norm(layer(x, *args))``. In eval mode an affine BatchNorm folds into ``layer``'s weight
+    and bias (one pass fewer over the features), unless the weight outweighs the features it
+    produces, where scaling it would cost more than the pass it saves."""
+    fold = norm.affine() if isinstance(norm, BatchNorm) else None
+    if fold is not None and hasattr(layer, "forward_affine"):
+        weight = layer.module.weight if isinstance(layer, Linear) else layer.weight
+        if weight.numel() <= len(x) * fold[0].numel():
+            return layer.forward_affine(x, *fold, *args)
+    return norm(layer(x, *args))
+
+
+class SparseSequential(nn.Sequential):
+    """``nn.Sequential`` on sparse tensors that folds every BatchNorm following a convolution or
+    linear layer (:func:`conv_norm`); the same modules and parameters as ``nn.Sequential``."""
+
+    def forward(self, x):
+        mods = list(self)
+        i = 0
+        while i < len(mods):
+            if i + 1 < len(mods) and isinstance(mods[i + 1], BatchNorm):
+                x = conv_norm(mods[i], mods[i + 1], x)
+                i += 2
+            else:
+                x = mods[i](x)
+                i += 1
+        return x
+
 
 def conv_bn_relu(
     in_channels: int,
@@ -161,7 +242,7 @@ def conv_bn_relu(
     stride: int = 1,
     dilation: int = 1,
     relu: bool = True,
-) -> nn.Sequential:
+) -> SparseSequential:
     """The conv -> BN (-> ReLU) unit that the networks stack."""
     layers: list[nn.Module] = [
         SparseConv3d(in_channels, out_channels, kernel_size, stride, dilation),
@@ -169,4 +250,4 @@ def conv_bn_relu(
     ]
     if relu:
         layers.append(ReLU(inplace=True))
-    return nn.Sequential(*layers)
+    return SparseSequential(*layers)
