@@ -7,9 +7,17 @@ import torch
 
 from tests.models.helpers import bn_eval, randomise_batchnorm
 from tests.sparse.helpers import random_batch
-from transloc3d.models import build_model
-from transloc3d.sparse import BatchNorm, Linear, ReLU, SparseConv3d, SparseSequential, conv_norm
-from transloc3d.sparse.nn import batchnorm_affine, linear_norm
+from transloc3d.models import build_model, count_flops
+from transloc3d.sparse import (
+    BatchNorm,
+    Linear,
+    ReLU,
+    SparseConv3d,
+    SparseSequential,
+    collate,
+    conv_norm,
+)
+from transloc3d.sparse.nn import batchnorm_affine
 
 
 @pytest.mark.parametrize("k,s,bias", [(1, 1, False), (3, 1, True), (5, 1, False), (2, 2, True)])
@@ -40,7 +48,7 @@ def test_batchnorm_is_not_folded_in_training():
     assert batchnorm_affine(untracked) is None
 
 
-def test_sparse_sequential_and_linear_norm_match_unfolded():
+def test_sparse_sequential_matches_unfolded():
     x = random_batch(seed=3, channels=5)
     seq = SparseSequential(
         Linear(5, 7, bias=True), BatchNorm(7), ReLU(), Linear(7, 4), BatchNorm(4)
@@ -50,12 +58,6 @@ def test_sparse_sequential_and_linear_norm_match_unfolded():
     seq.eval()
     plain = torch.nn.Sequential(*seq).eval()  # the same modules, no folding
     torch.testing.assert_close(seq(x).feats, plain(x).feats, rtol=1e-10, atol=1e-10)
-    lin, bn = torch.nn.Linear(5, 3).double(), torch.nn.BatchNorm1d(3).double()
-    randomise_batchnorm(bn)
-    bn.eval()
-    torch.testing.assert_close(
-        linear_norm(lin, bn, x.feats), bn(lin(x.feats)), rtol=1e-10, atol=1e-10
-    )
 
 
 @pytest.mark.parametrize("name", ["transloc3d", "minkloc3d"])
@@ -67,10 +69,13 @@ def test_whole_model_eval_output_unchanged_by_folding(name, monkeypatch):
     randomise_batchnorm(model)
     model.eval()
     clouds = [torch.rand(300, 3) * 2 - 1, torch.rand(120, 3) * 2 - 1]
+    batch = collate(clouds, model.config.voxel_size)[0]
     with torch.no_grad():
         folded = model.embed(clouds)
-        monkeypatch.setattr("transloc3d.sparse.nn.batchnorm_affine", lambda bn: None)
-        monkeypatch.setattr("transloc3d.modules.netvlad.batchnorm_affine", lambda bn: None)
-        monkeypatch.setattr("transloc3d.sparse.nn.BatchNorm.affine", lambda self: None)
+    flops = count_flops(model, batch, depth=3)
+    monkeypatch.setattr("transloc3d.sparse.nn.BatchNorm.affine", lambda self: None)
+    with torch.no_grad():
         unfolded = model.embed(clouds)
     torch.testing.assert_close(folded, unfolded, rtol=1e-4, atol=1e-5)
+    # Folded layers run under their own hooks: the FLOP count does not depend on folding.
+    assert count_flops(model, batch, depth=3) == flops

@@ -14,7 +14,7 @@ from collections import defaultdict
 import torch
 from torch import nn
 
-from transloc3d.sparse import SparseConv3d, SparseConvTranspose3d, SparseTensor, collate
+from transloc3d.sparse import Linear, SparseConv3d, SparseConvTranspose3d, SparseTensor, collate
 from transloc3d.sparse import kernel_map as km
 
 
@@ -42,6 +42,9 @@ def _own_flops(module: nn.Module, args, output) -> int:
     if isinstance(module, SparseConv3d):
         _, kmap = module.kernel_map(args[0])
         return 2 * kmap.num_pairs * module.in_channels * module.out_channels
+    if isinstance(module, Linear):  # the wrapper, which may fold a BN into its own GEMM
+        lin = module.module
+        return 2 * len(args[0]) * lin.in_features * lin.out_features
     if isinstance(module, nn.Linear):
         rows = args[0].numel() // module.in_features
         return 2 * rows * module.in_features * module.out_features
@@ -57,7 +60,11 @@ def count_flops(model: nn.Module, x: SparseTensor, depth: int = 1) -> dict[str, 
     figure. Runs the forward in eval mode without gradients and restores the mode."""
     counts: dict[str, int] = defaultdict(int)
     handles = []
+    # A wrapped nn.Linear is counted by its wrapper (the wrapper's folded path skips it).
+    wrapped = {id(m.module) for m in model.modules() if isinstance(m, Linear)}
     for name, module in model.named_modules():
+        if id(module) in wrapped:
+            continue
         key = ".".join(name.split(".")[:depth]) or "(model)"
 
         def hook(mod, args, output, key=key):

@@ -10,7 +10,6 @@ from torch import nn
 
 from transloc3d.modules.segments import cloud_spans, inverse_order
 from transloc3d.sparse import BatchNorm, Linear, ReLU, SparseSequential, SparseTensor
-from transloc3d.sparse.nn import linear_norm
 
 
 def linear_bn_relu(in_channels: int, out_channels: int) -> SparseSequential:
@@ -86,7 +85,7 @@ class ExternalAttention(nn.Module):
         if order is not None:
             out = out.index_select(1, inverse_order(order))
         out = out.transpose(0, 1).reshape(n, self.channels)
-        offset = torch.relu(linear_norm(self.transform, self.norm, out - x.feats))
+        offset = torch.relu(self.norm(self.transform(out - x.feats)))
         return x.replace(x.feats + offset)
 
     def flop_count(self, args, output) -> int:

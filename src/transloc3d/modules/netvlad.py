@@ -10,7 +10,6 @@ from torch import nn
 
 from transloc3d.modules.segments import segment_matmul_t
 from transloc3d.sparse import SparseTensor
-from transloc3d.sparse.nn import batchnorm_affine
 
 
 class ContextGating(nn.Module):
@@ -67,11 +66,7 @@ class NetVLAD(nn.Module):
 
     def soft_assignment(self, x: SparseTensor) -> torch.Tensor:
         """(N, K) assignment of every voxel to the clusters (rows sum to 1)."""
-        fold = batchnorm_affine(self.assign_norm)
-        if fold is None:
-            return torch.softmax(self.assign_norm(x.feats @ self.assign), dim=1)
-        scale, shift = fold
-        return torch.softmax(torch.addmm(shift, x.feats, self.assign * scale), dim=1)
+        return torch.softmax(self.assign_norm(x.feats @ self.assign), dim=1)
 
     def vlad(self, x: SparseTensor) -> torch.Tensor:
         """(B, K, D) residual sums per cloud, before any normalisation."""

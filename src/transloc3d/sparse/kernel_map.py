@@ -1,7 +1,8 @@
 """Kernel maps: which input voxel feeds which output voxel through which kernel offset.
 
 A kernel map lists (input row, output row) pairs grouped by kernel offset, each group tagged with
-the row of the weight it uses. Convolutions then run one gather / GEMM / scatter-add per group.
+the row of the weight it uses. Convolutions then run one gather and one GEMM per group and sum
+the products per output row. A :class:`NeighborTable` holds the same map densely, for im2col.
 
 Two builders give identical maps:
 

@@ -88,16 +88,18 @@ class SparseConv3d(nn.Module):
                 f"expected {self.in_channels}"
             )
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        return self._convolve(x, self.weight, self.bias)
+    def forward(self, x: SparseTensor, affine=None) -> SparseTensor:
+        """The convolution; with ``affine=(scale, shift)`` its output times ``scale`` plus
+        ``shift`` per channel, folded into the weight and bias (how an eval-mode BatchNorm
+        after the layer costs no pass of its own, see :func:`conv_norm`)."""
+        return self._convolve(x, *self._folded(affine))
 
-    def forward_affine(
-        self, x: SparseTensor, scale: torch.Tensor, shift: torch.Tensor, *args
-    ) -> SparseTensor:
-        """``forward(x) * scale + shift`` per output channel, with the affine map folded into
-        the weight and bias (how an eval-mode BatchNorm after the layer costs nothing)."""
+    def _folded(self, affine):
+        if affine is None:
+            return self.weight, self.bias
+        scale, shift = affine
         bias = shift if self.bias is None else torch.addcmul(shift, self.bias, scale)
-        return self._convolve(x, self.weight * scale, bias, *args)
+        return self.weight * scale, bias
 
     def _convolve(self, x: SparseTensor, weight, bias) -> SparseTensor:
         self._check_input(x)
@@ -124,8 +126,10 @@ class SparseConvTranspose3d(SparseConv3d):
             raise ValueError("SparseConvTranspose3d needs stride >= 2")
         super().__init__(in_channels, out_channels, kernel_size, stride, dilation, bias)
 
-    def forward(self, x: SparseTensor, out_coords: SparseTensor | None = None) -> SparseTensor:
-        return self._convolve(x, self.weight, self.bias, out_coords)
+    def forward(
+        self, x: SparseTensor, out_coords: SparseTensor | None = None, affine=None
+    ) -> SparseTensor:
+        return self._convolve(x, *self._folded(affine), out_coords)
 
     def _convolve(self, x, weight, bias, out_coords: SparseTensor | None = None) -> SparseTensor:
         self._check_input(x)
@@ -175,9 +179,12 @@ class Linear(_FeatureWrapper):
     def __init__(self, in_features: int, out_features: int, bias: bool = True):
         super().__init__(nn.Linear(in_features, out_features, bias=bias))
 
-    def forward_affine(self, x: SparseTensor, scale: torch.Tensor, shift: torch.Tensor):
-        """``forward(x) * scale + shift`` in one GEMM (see :meth:`SparseConv3d.forward_affine`)."""
-        return x.replace(linear_affine(self.module, x.feats, scale, shift))
+    def forward(self, x: SparseTensor, affine=None) -> SparseTensor:
+        """The linear map; with ``affine=(scale, shift)`` folded in (see
+        :meth:`SparseConv3d.forward`), still one GEMM."""
+        if affine is None:
+            return x.replace(self.module(x.feats))
+        return x.replace(linear_affine(self.module, x.feats, *affine))
 
 
 def batchnorm_affine(bn: nn.modules.batchnorm._BatchNorm):
@@ -200,21 +207,15 @@ def linear_affine(linear: nn.Linear, x: torch.Tensor, scale, shift) -> torch.Ten
     return torch.addmm(bias, x, (linear.weight * scale[:, None]).t())
 
 
-def linear_norm(linear: nn.Linear, norm: nn.modules.batchnorm._BatchNorm, x: torch.Tensor):
-    """``norm(linear(x))`` on dense rows, the BN folded into the GEMM when it is affine."""
-    fold = batchnorm_affine(norm)
-    return norm(linear(x)) if fold is None else linear_affine(linear, x, *fold)
-
-
 def conv_norm(layer: nn.Module, norm: nn.Module, x: SparseTensor, *args) -> SparseTensor:
     """``norm(layer(x, *args))``. In eval mode an affine BatchNorm folds into ``layer``'s weight
     and bias (one pass fewer over the features), unless the weight outweighs the features it
     produces, where scaling it would cost more than the pass it saves."""
     fold = norm.affine() if isinstance(norm, BatchNorm) else None
-    if fold is not None and hasattr(layer, "forward_affine"):
+    if fold is not None and isinstance(layer, (SparseConv3d, Linear)):
         weight = layer.module.weight if isinstance(layer, Linear) else layer.weight
         if weight.numel() <= len(x) * fold[0].numel():
-            return layer.forward_affine(x, *fold, *args)
+            return layer(x, *args, affine=fold)
     return norm(layer(x, *args))
 
 
