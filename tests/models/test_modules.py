@@ -171,11 +171,14 @@ def _ea_reference(ea: ExternalAttention, rows: torch.Tensor) -> torch.Tensor:
     return rows + torch.relu(bn_eval(lbr, ea.norm))
 
 
+@pytest.mark.parametrize("grad", [True, False])  # the autograd and the in-place inference paths
 @pytest.mark.parametrize("shuffle", [False, True])
-def test_external_attention_matches_per_cloud_reference(shuffle):
+def test_external_attention_matches_per_cloud_reference(shuffle, grad):
     ea = _eval_block(lambda: ExternalAttention(8, memory_size=5, heads=2))
     x = random_sparse(6, channels=8, shuffle=shuffle)
-    _assert_rows_close(x, ea(x).feats, [_ea_reference(ea, r) for r in per_cloud(x)])
+    with torch.set_grad_enabled(grad):
+        got = ea(x).feats
+    _assert_rows_close(x, got, [_ea_reference(ea, r) for r in per_cloud(x)])
 
 
 def test_external_attention_normalises_over_each_clouds_points():

@@ -169,7 +169,7 @@ def test_grid_neighbor_table_equals_pairs_map(k, d, in_stride):
     x = random_batch(seed=5 * k + d, stride=in_stride)
     grid_table = km.submanifold_table(x.cset, k, d)
     assert isinstance(grid_table, km.GridNeighborTable)
-    pairs_table = km.submanifold_map(x.cset, k, d).neighbor_table(k**3)
+    pairs_table = km.submanifold_map(x.cset, k, d).neighbor_table(k**3, x.device)
     assert torch.equal(grid_table.table, pairs_table.table)
     assert (
         grid_table.num_pairs == pairs_table.num_pairs == km.submanifold_map(x.cset, k, d).num_pairs

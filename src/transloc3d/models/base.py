@@ -23,13 +23,14 @@ class PlaceRecognitionNet(nn.Module):
 
     ``eval_chunk_voxels``: in eval mode without gradients, a batch of more input voxels runs as
     consecutive groups of whole clouds of at most that many voxels. Eval-mode computation is per
-    cloud, so the descriptors are the same; the per-voxel tensors then stay in cache (about 15%
-    faster at batch 16 on a 2-core CPU) and peak memory stops growing with the batch. ``None``
-    turns it off.
+    cloud, so the descriptors are the same, and peak memory stops growing with the batch.
+    Larger groups spread the per-operation overhead over more voxels: on a 2-core CPU at batch 16
+    the default ran about 5% faster than groups of 12288 voxels and as fast as no grouping.
+    ``None`` turns it off.
     """
 
-    #: About four 4096-point submaps at voxel size 0.01.
-    eval_chunk_voxels: int | None = 12288
+    #: About eleven 4096-point submaps at voxel size 0.01.
+    eval_chunk_voxels: int | None = 32768
 
     def __init__(self, config):
         super().__init__()

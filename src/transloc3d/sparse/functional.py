@@ -142,7 +142,7 @@ class _SparseConvFunction(torch.autograd.Function):
         else:
             ctx.columns = method == "columns"
         if ctx.columns and isinstance(kmap, KernelMap):
-            kmap = kmap.neighbor_table(kv)
+            kmap = kmap.neighbor_table(kv, x.device)
         ctx.kmap = kmap
         ctx.save_for_backward(x, weight)
         if ctx.columns:

@@ -108,21 +108,17 @@ class KernelMap:
         """Iterate over (weight row, input rows, output rows)."""
         return iter(self.pairs)
 
-    def neighbor_table(self, kernel_volume: int) -> NeighborTable:
-        """The same map as a dense :class:`NeighborTable` of ``kernel_volume`` weight rows (for
-        the columns evaluation). Cached."""
+    def neighbor_table(self, kernel_volume: int, device: torch.device) -> NeighborTable:
+        """The same map as a dense :class:`NeighborTable` of ``kernel_volume`` weight rows on
+        ``device`` (for the columns evaluation). Cached."""
         if self._table is None or self._table.kernel_volume != kernel_volume:
-            kv = kernel_volume
-            table = torch.full((self.n_out, kv), -1, dtype=torch.int32, device=self._device())
+            table = torch.full((self.n_out, kernel_volume), -1, dtype=torch.int32, device=device)
             if self.identity is not None:
-                table[:, self.identity] = torch.arange(self.n_out, dtype=torch.int32)
+                table[:, self.identity] = torch.arange(self.n_out, dtype=torch.int32, device=device)
             for w, rows_in, rows_out in self.pairs:
                 table[rows_out, w] = rows_in.to(torch.int32)
             self._table = NeighborTable(table, self.n_in)
         return self._table
-
-    def _device(self):
-        return self.pairs[0][1].device if self.pairs else torch.device("cpu")
 
     def transposed(self) -> KernelMap:
         """The same pairs with input and output swapped (for transposed convolutions and input
@@ -280,6 +276,7 @@ class _Grid:
         if (n_cols + 1) * ez > GRID_BUDGET:
             return None
         g = cls()
+        g._rows = None  # the cell array of input rows, made by the first look-up
         g.k, g.dilation, g.axis, g.ey, g.ez = k, dilation, axis, ey, ez
         g.n_cells = (n_cols + 1) * ez
         g.n_out = len(dst)
@@ -314,9 +311,11 @@ class _Grid:
 
     def lookup(self, xy: list[int]) -> torch.Tensor:
         """(n_xy, n_out, k): the input row at every z offset of those columns, or -1."""
-        rows = torch.full((self.n_cells,), -1, dtype=torch.int32, device=self.dcol.device)
-        rows[self.slots] = torch.arange(len(self.slots), dtype=torch.int32, device=rows.device)
-        found = self.windows(rows).index_select(0, self.starts(xy).view(-1))
+        if self._rows is None:
+            rows = torch.full((self.n_cells,), -1, dtype=torch.int32, device=self.dcol.device)
+            rows[self.slots] = torch.arange(len(self.slots), dtype=torch.int32, device=rows.device)
+            self._rows = rows
+        found = self.windows(self._rows).index_select(0, self.starts(xy).view(-1))
         return found.view(len(xy), self.n_out, self.k)
 
 
@@ -372,7 +371,8 @@ def submanifold_table(cset: CoordinateSet, kernel_size: int, dilation: int) -> N
     if key not in cset.cache:
         grid = _Grid.make(cset, cset, kernel_size, dilation, cset.stride)
         if grid is None:
-            table = submanifold_map(cset, kernel_size, dilation).neighbor_table(kernel_size**3)
+            kmap = submanifold_map(cset, kernel_size, dilation)
+            table = kmap.neighbor_table(kernel_size**3, cset.device)
         else:
             table = GridNeighborTable(grid)
         cset.cache[key] = table
