@@ -84,7 +84,9 @@ def bench_train(model, clouds, device, reps):
         loss.backward()
         opt.step()
 
-    t = timeit(step, device, reps)
+    # Two warm-up steps: the first ones still fault in the pages of the activations and
+    # gradients (seconds of system time on the 2-core VM), which a long run pays only once.
+    t = timeit(step, device, reps, warmup=2)
     row = {"kind": "train", "batch": len(clouds), "step_s": t, "clouds_per_s": len(clouds) / t}
 
     return row, lambda: peak_memory_mib(step, device)
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"GFLOP/cloud, {row['gflop_per_s']:5.1f} GFLOP/s = "
                 f"{row['pct_of_gemm_peak']:4.1f}% of peak"
             )
-        row, memory = bench_train(model, batch_of(submaps, train_batch), device, 2)
+        row, memory = bench_train(model, batch_of(submaps, train_batch), device, 3)
         rows.append(row | {"model": name, "parameters": params})
         memory_checks.append(memory)
         print(

@@ -24,13 +24,14 @@ class PlaceRecognitionNet(nn.Module):
     ``eval_chunk_voxels``: in eval mode without gradients, a batch of more input voxels runs as
     consecutive groups of whole clouds of at most that many voxels. Eval-mode computation is per
     cloud, so the descriptors are the same, and peak memory stops growing with the batch.
-    Larger groups spread the per-operation overhead over more voxels: on a 2-core CPU at batch 16
-    the default ran about 5% faster than groups of 12288 voxels and as fast as no grouping.
-    ``None`` turns it off.
+    Larger groups spread the per-operation overhead over more voxels, smaller ones need less
+    memory: on a 2-core CPU at batch 16, groups of 16384 voxels ran 5-10% faster than groups of
+    12288 with the same peak memory (190 MiB), while 32768 saved at most another 5% for 1.5x
+    the memory. ``None`` turns it off.
     """
 
-    #: About eleven 4096-point submaps at voxel size 0.01.
-    eval_chunk_voxels: int | None = 32768
+    #: About five 4096-point submaps at voxel size 0.01.
+    eval_chunk_voxels: int | None = 16384
 
     def __init__(self, config):
         super().__init__()
