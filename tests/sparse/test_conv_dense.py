@@ -178,3 +178,17 @@ def test_grid_neighbor_table_equals_pairs_map(k, d, in_stride):
     torch.testing.assert_close(grid_table.columns(feats), pairs_table.columns(feats))
     cols = torch.randn(len(x), k**3 * 3, dtype=torch.float64)
     torch.testing.assert_close(grid_table.add_columns(cols), pairs_table.add_columns(cols))
+
+
+@pytest.mark.parametrize("k,s", [(3, 1), (2, 2)])
+def test_weight_gradient_without_input_gradient(k, s):
+    """Data inputs need no input gradient: the weight gradient alone still matches."""
+    x = random_batch(seed=7 * k + s, channels=8)
+    conv = SparseConv3d(8, 4, k, stride=s).double()
+    y = conv(x)  # x.feats does not require grad
+    w_dense = conv.weight.detach().clone().requires_grad_(True)
+    ref = dense_conv(x, w_dense, k, s, 1, y.coords)
+    probe = torch.randn_like(ref)
+    (y.feats * probe).sum().backward()
+    (ref * probe).sum().backward()
+    torch.testing.assert_close(conv.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)

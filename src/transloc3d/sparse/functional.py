@@ -100,11 +100,12 @@ def _pairs_backward(x, weight, kmap, grad_out, need_x):
             grad_x = torch.mm(grad_out, wt[kmap.identity])
     if not kmap.pairs:
         return (x.new_zeros(x.shape) if need_x and grad_x is None else grad_x), grad_w
-    chunks = kmap.segment_chunks(1, _chunk_pairs(c_in))
+    # Without an input gradient there is nothing to sum, so no plan to build: one run.
+    chunks = kmap.segment_chunks(1, _chunk_pairs(c_in)) if need_x else [(0, len(kmap.pairs))]
     xbuf = x.new_empty(kmap.max_group, c_in)
     gbuf = grad_out.new_empty(kmap.max_group, grad_out.shape[1])
     pbuf = x.new_empty(max(c[2].numel() for c in chunks), c_in) if need_x else None
-    for a, b, order, offsets in chunks:
+    for a, b, *plan in chunks:
         s = 0
         for w, rows_in, rows_out in kmap.pairs[a:b]:
             n = rows_in.numel()
@@ -115,7 +116,7 @@ def _pairs_backward(x, weight, kmap, grad_out, need_x):
                 torch.mm(gg, wt[w], out=pbuf[s : s + n])
             s += n
         if need_x:
-            part = _segment_sum(pbuf[:s], order, offsets)
+            part = _segment_sum(pbuf[:s], *plan)
             grad_x = part if grad_x is None else grad_x.add_(part)
     return grad_x, grad_w
 
