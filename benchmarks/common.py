@@ -37,8 +37,10 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def timeit(fn: Callable[[], object], device: torch.device, reps: int, warmup: int = 1) -> float:
-    """Median wall time of ``fn`` in seconds."""
+def time_reps(
+    fn: Callable[[], object], device: torch.device, reps: int, warmup: int = 1
+) -> list[float]:
+    """Wall times of ``reps`` calls of ``fn`` after ``warmup`` calls, in seconds."""
     for _ in range(warmup):
         fn()
     sync(device)
@@ -48,7 +50,12 @@ def timeit(fn: Callable[[], object], device: torch.device, reps: int, warmup: in
         fn()
         sync(device)
         times.append(time.perf_counter() - t)
-    return statistics.median(times)
+    return times
+
+
+def timeit(fn: Callable[[], object], device: torch.device, reps: int, warmup: int = 1) -> float:
+    """Median wall time of ``fn`` in seconds."""
+    return statistics.median(time_reps(fn, device, reps, warmup))
 
 
 def _proc_status_kib(field: str) -> int | None:

@@ -8,13 +8,15 @@ forward, as ``model.embed``; kernel maps are built afresh for every batch) and f
 forward's FLOPs (``transloc3d.models.count_flops``: 2 x multiply-adds of every convolution pair
 and linear map) and the achieved FLOP/s against the fp32 GEMM peak measured in the same run; a
 training step (forward, triplet loss, backward, Adam) at batch 32 (--quick: 8). Times are
-medians after a warm-up. Peak memory is what one call adds (common.peak_memory_mib), measured
-after every timing. Results go to benchmarks/results/model[_DEVICE].json.
+medians after a warm-up (inference rows also give the best repeat). Peak memory is what one
+call adds (common.peak_memory_mib), measured after every timing. Results go to
+benchmarks/results/model[_DEVICE].json.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 from pathlib import Path
 
@@ -28,6 +30,7 @@ from common import (  # noqa: E402
     gemm_peak_gflops,
     load_real_submaps,
     peak_memory_mib,
+    time_reps,
     timeit,
     write_json,
 )
@@ -53,20 +56,26 @@ def bench_inference(model, clouds, device, reps, peak):
 
     with torch.inference_mode():
         flops = count_flops(model, quantise())["total"]
-    t_quantise = timeit(quantise, device, reps)
-    t_total = timeit(embed, device, reps)
+    q_times = time_reps(quantise, device, reps)
+    times = time_reps(embed, device, reps)
+    t_quantise, t_total = statistics.median(q_times), statistics.median(times)
     t_forward = max(t_total - t_quantise, 1e-9)
+    # The best repeat beside the median: on a shared machine the spread is the neighbours'.
+    t_best = max(min(times) - min(q_times), 1e-9)
     b = len(clouds)
     row = {
         "kind": "inference",
         "batch": b,
+        "reps": reps,
         "clouds_per_s": b / t_total,
         "forward_clouds_per_s": b / t_forward,
         "ms_per_batch": 1e3 * t_total,
+        "ms_per_batch_best": 1e3 * min(times),
         "quantise_ms": 1e3 * t_quantise,
         "gflop_per_cloud": flops / b / 1e9,
         "gflop_per_s": flops / t_forward / 1e9,
         "pct_of_gemm_peak": 100 * flops / t_forward / 1e9 / peak,
+        "pct_of_gemm_peak_best_rep": 100 * flops / t_best / 1e9 / peak,
     }
 
     return row, lambda: peak_memory_mib(embed, device)
@@ -105,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     batches = [1, 16] if args.quick else [1, 16, 64]
     train_batch = 8 if args.quick else 32
     # More repeats at small batches: a neighbour's burst on a shared machine weighs less.
-    reps = {1: 8, 16: 4}  # per batch size; 3 above
+    reps = {1: 8, 16: 7}  # per batch size; 3 above
     if args.quick:
         reps = {b: max(2, r // 2) for b, r in reps.items()}
 
@@ -126,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{name:>10} batch {b:3d}: {row['clouds_per_s']:6.1f} clouds/s "
                 f"(forward {row['forward_clouds_per_s']:6.1f}), {row['gflop_per_cloud']:.2f} "
                 f"GFLOP/cloud, {row['gflop_per_s']:5.1f} GFLOP/s = "
-                f"{row['pct_of_gemm_peak']:4.1f}% of peak"
+                f"{row['pct_of_gemm_peak']:4.1f}% of peak (best of {n_reps}: "
+                f"{row['pct_of_gemm_peak_best_rep']:4.1f}%)"
             )
         row, memory = bench_train(model, batch_of(submaps, train_batch), device, 3)
         rows.append(row | {"model": name, "parameters": params})
@@ -149,8 +159,10 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"gemm_peak_gflops": peak}
     if at16:
         pct = at16[0]["pct_of_gemm_peak"]
+        # The target is judged on the median repeat; the best one is reported beside it.
         summary.update(
             transloc3d_batch16_pct_of_peak=pct,
+            transloc3d_batch16_pct_of_peak_best_rep=at16[0]["pct_of_gemm_peak_best_rep"],
             target_pct=100 * TARGET,
             target_met=pct >= 100 * TARGET,
         )

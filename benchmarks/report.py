@@ -51,13 +51,18 @@ def _header(payload: dict) -> str:
     )
 
 
+def _best(r: dict) -> str:
+    best = r.get("pct_of_gemm_peak_best_rep")  # absent from results of older runs
+    return "" if best is None else f"{best:.1f} ({r['reps']} repeats)"
+
+
 def model_table(payload: dict) -> str:
     lines = [
         _header(payload),
         "",
         "| model | parameters | batch | clouds/s | GFLOP/cloud | GFLOP/s | % of GEMM peak "
-        "| peak memory added |",
-        "|---|---|---|---|---|---|---|---|",
+        "| best repeat: % of peak | peak memory added |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in payload["results"]:
         if r["kind"] != "inference":
@@ -65,7 +70,7 @@ def model_table(payload: dict) -> str:
         lines.append(
             f"| {r['model']} | {r['parameters'] / 1e6:.2f} M | {r['batch']} "
             f"| {r['clouds_per_s']:.1f} | {r['gflop_per_cloud']:.2f} | {r['gflop_per_s']:.0f} "
-            f"| {r['pct_of_gemm_peak']:.1f} | {r['peak_mem_mib']:.0f} MiB |"
+            f"| {r['pct_of_gemm_peak']:.1f} | {_best(r)} | {r['peak_mem_mib']:.0f} MiB |"
         )
     lines += [
         "",

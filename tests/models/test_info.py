@@ -43,6 +43,24 @@ def test_count_flops_keeps_the_mode_and_bn_stats():
     torch.testing.assert_close(bn.running_mean, before)
 
 
+def test_count_flops_counts_whole_batches_through_eval_chunking():
+    model = build_model(TINY["transloc3d"])
+    clouds = [synthetic_cloud(200 + 50 * s, voxel_size=0.05, seed=s) for s in range(4)]
+    x = collate(clouds, 0.05)[0]
+    pooling = model.pooling
+    kd = pooling.clusters * pooling.feature_size
+    per_cloud = [count_flops(model, collate([c], 0.05)[0])["pooling"] for c in clouds]
+    model.eval_chunk_voxels = 250  # one cloud per group
+    flops = count_flops(model, x)
+    assert model.eval_chunk_voxels == 250
+    # The head (projection and gating) counted once per cloud, as alone.
+    assert flops["pooling"] == sum(per_cloud)
+    assert flops["pooling"] > 2 * len(clouds) * kd * pooling.output_dim
+    del model.eval_chunk_voxels
+    assert count_flops(model, x) == flops
+    assert "eval_chunk_voxels" not in model.__dict__
+
+
 def test_synthetic_cloud_has_exactly_the_voxels():
     for voxels in (1, 500, 3500):
         pts = synthetic_cloud(voxels, seed=voxels)

@@ -215,12 +215,35 @@ def test_split_clouds_keeps_whole_clouds():
 
     x = random_sparse(0, sizes=(30, 1, 12, 45, 5), channels=2)
     groups = list(split_clouds(x, max_voxels=40))
-    assert [g.batch_size for g in groups] == [2, 1, 1, 1]  # 30+1 | 12 | 45 (alone) | 5
+    assert [g.batch_size for g in groups] == [1, 2, 1, 1]  # 30 | 1+12 | 45 (alone) | 5
     got = [rows for g in groups for rows in per_cloud(g)]
     expected = per_cloud(x)
     assert len(got) == len(expected)
     for g, e in zip(got, expected, strict=True):
         torch.testing.assert_close(g, e)
+
+
+def test_group_clouds_fewest_groups_as_even_as_possible():
+    from transloc3d.modules.segments import group_clouds
+
+    assert [len(g) for g in group_clouds([10] * 16, 110)] == [8, 8]  # not 11 + 5
+    assert [len(g) for g in group_clouds([10] * 10, 40)] == [3, 4, 3]
+    assert group_clouds([5, 6], 100) == [[0, 1]]
+    assert group_clouds([50, 1, 1], 40) == [[0], [1, 2]]  # a cloud over the cap alone
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        sizes = [int(v) for v in rng.integers(1, 60, size=int(rng.integers(1, 25)))]
+        cap = int(rng.integers(20, 150))
+        groups = group_clouds(sizes, cap)
+        assert [b for g in groups for b in g] == list(range(len(sizes)))
+        assert all(len(g) == 1 or sum(sizes[b] for b in g) <= cap for g in groups)
+        # As few groups as filling them in order gives.
+        fill, rows = 1, 0
+        for n in sizes:
+            if rows and rows + n > cap:
+                fill, rows = fill + 1, 0
+            rows += n
+        assert len(groups) == fill
 
 
 def test_full_size_float32_exactness_on_real_submaps(real_clouds):

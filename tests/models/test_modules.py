@@ -167,8 +167,8 @@ def _ea_reference(ea: ExternalAttention, rows: torch.Tensor) -> torch.Tensor:
         a = a / (1e-9 + a.sum(0, keepdim=True))  # over this cloud's points
         heads.append(a @ values[:, i * d : (i + 1) * d])
     f_ea = torch.cat(heads, 1)
-    lbr = F.linear(f_ea - rows, ea.transform.weight, ea.transform.bias)
-    return rows + torch.relu(bn_eval(lbr, ea.norm))
+    lbr = F.linear(f_ea - rows, ea.transform.module.weight, ea.transform.module.bias)
+    return rows + torch.relu(bn_eval(lbr, ea.norm.module))
 
 
 @pytest.mark.parametrize("grad", [True, False])  # the autograd and the in-place inference paths

@@ -192,3 +192,44 @@ def test_weight_gradient_without_input_gradient(k, s):
     (y.feats * probe).sum().backward()
     (ref * probe).sum().backward()
     torch.testing.assert_close(conv.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("need_x", [True, False])
+@pytest.mark.parametrize("k,s", [(3, 1), (5, 1), (3, 2), (2, 2)])
+def test_small_product_buffers_match_dense(monkeypatch, k, s, need_x):
+    """Many segment-sum runs (a product buffer of 8 rows): every run boundary, with and
+    without couples (stride-1 maps have them, strided maps do not), still sums to the dense
+    conv, forward and backward."""
+    from transloc3d.sparse import functional
+
+    monkeypatch.setattr(functional, "PRODUCT_BUFFER_BYTES", 8 * 4 * 4)
+    x = random_batch(seed=17 + k + s, channels=4)
+    conv = SparseConv3d(4, 4, k, stride=s).double()
+    out_set, kmap = (x.cset, km.submanifold_map(x.cset, k, 1)) if s == 1 else conv.kernel_map(x)
+    assert kmap.couples == (s == 1)
+    assert len(kmap.segment_chunks(2, functional._chunk_pairs(4))) > 3
+    feats = x.feats.clone().requires_grad_(need_x)
+    y = sparse_conv(feats, conv.weight, kmap, method="pairs")
+    w_dense = conv.weight.detach().clone().requires_grad_(True)
+    f_dense = x.feats.clone().requires_grad_(need_x)
+    ref = dense_conv(x.replace(f_dense), w_dense, k, s, 1, SparseTensor(out_set, y).coords)
+    params = (feats, conv.weight) if need_x else (conv.weight,)
+    ref_params = (f_dense, w_dense) if need_x else (w_dense,)
+    assert_same_outputs_and_grads(y, ref, params, ref_params)
+
+
+def test_submanifold_maps_pair_each_offset_with_its_mirror():
+    x = random_batch(seed=23)
+    for k, d in ((3, 1), (5, 2)):
+        kmap = km.submanifold_map(x.cset, k, d)
+        kv = k**3
+        assert kmap.couples and len(kmap.pairs) % 2 == 0
+        for (wa, ia, oa), (wb, ib, ob) in zip(kmap.pairs[::2], kmap.pairs[1::2], strict=True):
+            assert wb == kv - 1 - wa
+            assert torch.equal(ia, ob) and torch.equal(oa, ib)
+        for a, b, _, _ in kmap.segment_chunks(1, 7):
+            assert a % 2 == 0 and b % 2 == 0  # a run never splits a couple
+        assert kmap.transposed().couples
+    i = torch.arange(3)
+    with pytest.raises(ValueError, match="couples"):
+        km.KernelMap([(0, i, i), (1, i[:2], i[:2])], 3, 3, couples=True)

@@ -42,12 +42,23 @@ class PlaceRecognitionNet(nn.Module):
         chunk = self.eval_chunk_voxels
         if chunk and not return_aux and len(x) > chunk:
             if not self.training and not torch.is_grad_enabled():
-                return torch.cat([self.descriptors(g) for g in split_clouds(x, chunk)])
+                groups = split_clouds(x, chunk)
+                return self.head(torch.cat([self.cloud_vectors(g) for g in groups]))
         return self.descriptors(x, return_aux)
 
     def descriptors(self, x: SparseTensor, return_aux: bool = False) -> Any:
         """The network on one batch (``forward`` minus the input checks and eval chunking)."""
         raise NotImplementedError
+
+    def cloud_vectors(self, x: SparseTensor) -> torch.Tensor:
+        """(B, P) per-cloud vectors that :meth:`head` turns into descriptors; eval chunking
+        runs this per group of clouds and the head once on the whole batch (default: the
+        descriptors themselves)."""
+        return self.descriptors(x)
+
+    def head(self, v: torch.Tensor) -> torch.Tensor:
+        """Descriptors of the (B, P) :meth:`cloud_vectors` (default: the identity)."""
+        return v
 
     @property
     def descriptor_size(self) -> int:

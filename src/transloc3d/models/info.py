@@ -54,6 +54,9 @@ def _own_flops(module: nn.Module, args, output) -> int:
     return 0
 
 
+_UNSET = object()
+
+
 def count_flops(model: nn.Module, x: SparseTensor, depth: int = 1) -> dict[str, int]:
     """FLOPs of one forward pass on the batch ``x``, per module at ``depth`` (as
     :func:`count_parameters`) and ``"total"``; divide by ``x.batch_size`` for a per-cloud
@@ -72,12 +75,23 @@ def count_flops(model: nn.Module, x: SparseTensor, depth: int = 1) -> dict[str, 
 
         handles.append(module.register_forward_hook(hook))
     was_training = model.training
+    # Eval chunking splits the batch into groups of clouds: the same FLOPs, but the head would
+    # run outside its module's hook.
+    chunked = hasattr(model, "eval_chunk_voxels")
+    own = model.__dict__.get("eval_chunk_voxels", _UNSET)
     model.eval()
     try:
+        if chunked:
+            model.eval_chunk_voxels = None
         with torch.no_grad():
             model(x)
     finally:
         model.train(was_training)
+        if chunked:
+            if own is _UNSET:
+                del model.eval_chunk_voxels
+            else:
+                model.eval_chunk_voxels = own
         for h in handles:
             h.remove()
     out = {k: v for k, v in counts.items() if v}

@@ -62,3 +62,13 @@ class TransLoc3D(PlaceRecognitionNet):
         if return_aux:
             return desc, {"arf_weights": weights, "arf_features": x, "local_features": local}
         return desc
+
+    def cloud_vectors(self, x: SparseTensor):
+        """NetVLAD's normalised (B, clusters * feature_size) vectors, before its projection."""
+        x = self.stem(x)
+        if self.arf is not None:
+            x = self.arf(x)
+        return self.pooling.aggregate(self.transformer(x))
+
+    def head(self, v):
+        return self.pooling.project(v)

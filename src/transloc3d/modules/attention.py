@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from transloc3d.modules.segments import cloud_spans, inverse_order
-from transloc3d.sparse import BatchNorm, Linear, ReLU, SparseSequential, SparseTensor
+from transloc3d.sparse import BatchNorm, Linear, ReLU, SparseSequential, SparseTensor, conv_norm
 
 
 def linear_bn_relu(in_channels: int, out_channels: int) -> SparseSequential:
@@ -40,8 +40,9 @@ class ExternalAttention(nn.Module):
         self.query = nn.Linear(channels, channels, bias=False)
         self.memory = nn.Parameter(torch.empty(channels, memory_size))
         self.value = nn.Linear(channels, channels, bias=True)
-        self.transform = nn.Linear(channels, channels, bias=True)
-        self.norm = nn.BatchNorm1d(channels)
+        # Sparse wrappers, so that in eval mode the BN folds into the transform's GEMM.
+        self.transform = Linear(channels, channels, bias=True)
+        self.norm = BatchNorm(channels)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -49,7 +50,7 @@ class ExternalAttention(nn.Module):
         nn.init.normal_(self.memory, 0.0, math.sqrt(2.0 / self.memory_size))
         with torch.no_grad():
             self.memory.div_(1e-6 + self.memory.norm(dim=0, keepdim=True))
-        for m in (self.query, self.value, self.transform, self.norm):
+        for m in (self.query, self.value, self.transform.module, self.norm.module):
             m.reset_parameters()
 
     def slot_softmax(self, x: SparseTensor) -> torch.Tensor:
@@ -96,8 +97,8 @@ class ExternalAttention(nn.Module):
                 torch.mm(a[j], scaled, out=out[start:end, j * d : (j + 1) * d])
         if order is not None:
             out = out.index_select(0, inverse_order(order))
-        offset = torch.relu_(self.norm(self.transform(out.sub_(x.feats))))
-        return x.replace(offset.add_(x.feats))
+        offset = conv_norm(self.transform, self.norm, x.replace(out.sub_(x.feats))).feats
+        return x.replace(offset.relu_().add_(x.feats))
 
     def _forward_autograd(self, x: SparseTensor) -> SparseTensor:
         n, h = len(x), self.heads
@@ -118,8 +119,8 @@ class ExternalAttention(nn.Module):
         if order is not None:
             out = out.index_select(1, inverse_order(order))
         out = out.transpose(0, 1).reshape(n, self.channels)
-        offset = torch.relu(self.norm(self.transform(out - x.feats)))
-        return x.replace(x.feats + offset)
+        offset = conv_norm(self.transform, self.norm, x.replace(out - x.feats)).feats
+        return x.replace(x.feats + torch.relu(offset))
 
     def flop_count(self, args, output) -> int:
         # The attention GEMMs; query/value/transform are nn.Linear, counted on their own.

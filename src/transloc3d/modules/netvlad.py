@@ -74,10 +74,19 @@ class NetVLAD(nn.Module):
         return segment_matmul_t(x, a, x.feats) - x.segment_sum(a).unsqueeze(2) * self.centres.t()
 
     def forward(self, x: SparseTensor) -> torch.Tensor:
+        return self.project(self.aggregate(x))
+
+    def aggregate(self, x: SparseTensor) -> torch.Tensor:
+        """(B, K * D) normalised VLAD vectors: the per-voxel part, before the projection."""
         if x.num_channels != self.feature_size:
             raise ValueError(f"NetVLAD expects {self.feature_size} channels, got {x.num_channels}")
         v = F.normalize(self.vlad(x), dim=2)
-        v = F.normalize(v.transpose(1, 2).reshape(x.batch_size, -1), dim=1)
+        return F.normalize(v.transpose(1, 2).reshape(x.batch_size, -1), dim=1)
+
+    def project(self, v: torch.Tensor) -> torch.Tensor:
+        """(B, output_dim) descriptors of (B, K * D) VLAD vectors: projection, BN, gating. The
+        projection's weight (32 MB at the paper's size) is read once per call whatever B is,
+        so callers that split a batch should project the whole batch at once."""
         y = self.out_norm(v @ self.projection)
         return self.gating(y) if self.gating is not None else y
 

@@ -46,23 +46,59 @@ def segment_matmul_t(x: SparseTensor, a: torch.Tensor, v: torch.Tensor) -> torch
     )
 
 
+def _greedy_groups(sizes: list[int], cap: int) -> list[list[int]]:
+    """Fewest consecutive groups of at most ``cap`` (a larger item alone), filled in order."""
+    groups: list[list[int]] = [[]]
+    rows = 0
+    for b, n in enumerate(sizes):
+        if groups[-1] and rows + n > cap:
+            groups.append([])
+            rows = 0
+        groups[-1].append(b)
+        rows += n
+    return groups
+
+
+def group_clouds(sizes: list[int], max_voxels: int) -> list[list[int]]:
+    """Consecutive groups of the clouds of ``sizes`` voxels: as few as groups of at most
+    ``max_voxels`` allow (a larger cloud alone), and as even as possible.
+
+    Why even: per-cloud cost rises steeply in small groups (per-operation overhead), so a batch
+    of 16 submaps runs faster as 8 + 8 than as 11 + 5."""
+    greedy = _greedy_groups(sizes, max_voxels)
+    g = len(greedy)
+    if g == 1:
+        return greedy
+    groups: list[list[int]] = []
+    i, remaining = 0, sum(sizes)
+    for j in range(g, 0, -1):
+        target = remaining / j
+        group, rows = [i], sizes[i]
+        i += 1
+        # Leave at least one cloud for each later group.
+        while i < len(sizes) - (j - 1) and (j == 1 or rows + sizes[i] <= max_voxels):
+            if j > 1 and abs(rows + sizes[i] - target) > abs(rows - target):
+                break
+            group.append(i)
+            rows += sizes[i]
+            i += 1
+        groups.append(group)
+        remaining -= rows
+    if any(len(gr) > 1 and sum(sizes[b] for b in gr) > max_voxels for gr in groups):
+        return greedy  # the last group overflowed: keep the filled-in-order groups
+    return groups
+
+
 def split_clouds(x: SparseTensor, max_voxels: int) -> Iterator[SparseTensor]:
-    """Consecutive groups of whole clouds of at most ``max_voxels`` voxels each (a larger cloud
-    alone), as tensors of their own with batch indices from 0; row order within a cloud is kept.
-    A generator, so that each group (and the kernel maps cached on it) can be freed before the
-    next is made."""
+    """Consecutive groups of whole clouds (:func:`group_clouds`: at most ``max_voxels`` voxels
+    each, a larger cloud alone, as even as possible), as tensors of their own with batch
+    indices from 0; row order within a cloud is kept. A generator, so that each group (and the
+    kernel maps cached on it) can be freed before the next is made."""
     order, spans = cloud_spans(x)
     coords, feats = x.coords, x.feats
     if order is not None:
         coords, feats = coords[order], feats[order]
-    groups: list[list[int]] = [[]]
-    rows = 0
-    for b, (s, e) in enumerate(spans):
-        if groups[-1] and rows + (e - s) > max_voxels:
-            groups.append([])
-            rows = 0
-        groups[-1].append(b)
-        rows += e - s
+    groups = group_clouds([e - s for s, e in spans], max_voxels)
     for g in groups:
         s, e = spans[g[0]][0], spans[g[-1]][1]
         c = coords[s:e].clone()

@@ -52,6 +52,44 @@ def _segment_sum(products: torch.Tensor, order: torch.Tensor, offsets: torch.Ten
     return F.embedding_bag(order, products, offsets, mode="sum")
 
 
+def _steps(kmap: KernelMap, a: int, b: int):
+    """One (key, input rows, output rows, matrices) per GEMM over groups a..b: a group (key:
+    its weight row; 1 matrix) or, in a map of couples, a couple (key: its index; 2 matrices,
+    their rows concatenated)."""
+    if kmap.couples:
+        rows_in, rows_out = kmap.couple_rows(1), kmap.couple_rows(2)
+        for c in range(a // 2, b // 2):
+            yield c, rows_in[c], rows_out[c], 2
+    else:
+        for w, rows_in, rows_out in kmap.pairs[a:b]:
+            yield w, rows_in, rows_out, 1
+
+
+def _step_weights(weight: torch.Tensor, kmap: KernelMap, transpose: bool) -> torch.Tensor:
+    """The weights ``_steps`` keys index: (kv, C_in, C_out), or (couples, 2, C_in, C_out)."""
+    if kmap.couples:
+        weight = weight.index_select(0, kmap.weight_rows).view(-1, 2, *weight.shape[1:])
+    return weight.transpose(-1, -2) if transpose else weight
+
+
+def _gemm(a: torch.Tensor, w: torch.Tensor, out: torch.Tensor, m: int) -> None:
+    """``out = a @ w`` for one matrix (m = 1), or for both stacked matrices of a couple."""
+    if m == 1:
+        torch.mm(a, w, out=out)
+    else:
+        n = a.shape[0] // 2
+        torch.bmm(a.view(2, n, a.shape[1]), w, out=out.view(2, n, out.shape[1]))
+
+
+def _gemm_tn(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, m: int) -> None:
+    """``out = a^T @ b`` per matrix (m = 1: one; m = 2: a couple's two)."""
+    if m == 1:
+        torch.mm(a.t(), b, out=out)
+    else:
+        n = a.shape[0] // 2
+        torch.bmm(a.view(2, n, a.shape[1]).transpose(1, 2), b.view(2, n, b.shape[1]), out=out)
+
+
 def _pairs_conv(
     x: torch.Tensor,
     weight: torch.Tensor,
@@ -62,28 +100,30 @@ def _pairs_conv(
 ) -> torch.Tensor:
     """(bias +) the sum over pairs of x[in] @ W[k] (or W[k]^T), summed into the out rows."""
     c_out = weight.shape[1] if transpose_w else weight.shape[2]
-    ws = weight.transpose(1, 2).unbind(0) if transpose_w else weight.unbind(0)
     if not kmap.pairs:
         if kmap.identity is not None:
-            w = ws[kmap.identity]
+            w = weight[kmap.identity]
+            w = w.t() if transpose_w else w
             return torch.mm(x, w) if bias is None else torch.addmm(bias, x, w)
         return x.new_zeros(n_out, c_out) if bias is None else bias.expand(n_out, c_out).clone()
     out = None
-    gbuf = x.new_empty(kmap.max_group, x.shape[1])
+    ws = _step_weights(weight, kmap, transpose_w)
+    gbuf = x.new_empty(2 * kmap.max_group if kmap.couples else kmap.max_group, x.shape[1])
     chunks = kmap.segment_chunks(2, _chunk_pairs(c_out))
     pbuf = x.new_empty(max(c[2].numel() for c in chunks), c_out)
     for a, b, order, offsets in chunks:
         s = 0
-        for w, rows_in, _ in kmap.pairs[a:b]:
+        for key, rows_in, _, m in _steps(kmap, a, b):
             n = rows_in.numel()
             g = torch.index_select(x, 0, rows_in, out=gbuf[:n])
-            torch.mm(g, ws[w], out=pbuf[s : s + n])
+            _gemm(g, ws[key], pbuf[s : s + n], m)
             s += n
         part = _segment_sum(pbuf[:s], order, offsets)
         out = part if out is None else out.add_(part)
     # Accumulating into the sums (beta = 1) spares the GEMM an output of its own.
     if kmap.identity is not None:
-        out.addmm_(x, ws[kmap.identity])
+        w = weight[kmap.identity]
+        out.addmm_(x, w.t() if transpose_w else w)
     return out if bias is None else out.add_(bias)
 
 
@@ -93,31 +133,36 @@ def _pairs_backward(x, weight, kmap, grad_out, need_x):
     grad_w = torch.zeros_like(weight)
     grad_x = None
     c_in = x.shape[1]
-    wt = weight.transpose(1, 2).unbind(0)
     if kmap.identity is not None:
         torch.mm(x.t(), grad_out, out=grad_w[kmap.identity])
         if need_x:
-            grad_x = torch.mm(grad_out, wt[kmap.identity])
+            grad_x = torch.mm(grad_out, weight[kmap.identity].t())
     if not kmap.pairs:
         return (x.new_zeros(x.shape) if need_x and grad_x is None else grad_x), grad_w
     # Without an input gradient there is nothing to sum, so no plan to build: one run.
     chunks = kmap.segment_chunks(1, _chunk_pairs(c_in)) if need_x else [(0, len(kmap.pairs))]
-    xbuf = x.new_empty(kmap.max_group, c_in)
-    gbuf = grad_out.new_empty(kmap.max_group, grad_out.shape[1])
+    rows = 2 * kmap.max_group if kmap.couples else kmap.max_group
+    xbuf = x.new_empty(rows, c_in)
+    gbuf = grad_out.new_empty(rows, grad_out.shape[1])
     pbuf = x.new_empty(max(c[2].numel() for c in chunks), c_in) if need_x else None
+    wt = _step_weights(weight, kmap, transpose=True)
+    # A couple's two weight gradients land in a (couples, 2, C_in, C_out) buffer first.
+    gw = weight.new_empty(wt.shape[0], 2, *weight.shape[1:]) if kmap.couples else grad_w
     for a, b, *plan in chunks:
         s = 0
-        for w, rows_in, rows_out in kmap.pairs[a:b]:
+        for key, rows_in, rows_out, m in _steps(kmap, a, b):
             n = rows_in.numel()
             xg = torch.index_select(x, 0, rows_in, out=xbuf[:n])
             gg = torch.index_select(grad_out, 0, rows_out, out=gbuf[:n])
-            torch.mm(xg.t(), gg, out=grad_w[w])
+            _gemm_tn(xg, gg, gw[key], m)
             if need_x:
-                torch.mm(gg, wt[w], out=pbuf[s : s + n])
+                _gemm(gg, wt[key], pbuf[s : s + n], m)
             s += n
         if need_x:
             part = _segment_sum(pbuf[:s], *plan)
             grad_x = part if grad_x is None else grad_x.add_(part)
+    if kmap.couples:
+        grad_w.index_copy_(0, kmap.weight_rows, gw.view(-1, *weight.shape[1:]))
     return grad_x, grad_w
 
 
