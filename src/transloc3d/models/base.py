@@ -22,12 +22,14 @@ class PlaceRecognitionNet(nn.Module):
     ``aux`` holds at least ``"local_features"`` (the SparseTensor that is pooled).
 
     ``eval_chunk_voxels``: in eval mode without gradients, a batch of more input voxels runs as
-    consecutive groups of whole clouds of at most that many voxels. Eval-mode computation is per
-    cloud, so the descriptors are the same, and peak memory stops growing with the batch.
-    Larger groups spread the per-operation overhead over more voxels, smaller ones need less
-    memory: on a 2-core CPU at batch 16, groups of 16384 voxels ran 5-10% faster than groups of
-    12288 with the same peak memory (190 MiB), while 32768 saved at most another 5% for 1.5x
-    the memory. ``None`` turns it off.
+    consecutive groups of whole clouds of at most that many voxels, as few and as even as
+    possible (:func:`~transloc3d.modules.segments.group_clouds`); :meth:`cloud_vectors` runs
+    per group and :meth:`head` once on the whole batch. Eval-mode computation is per cloud, so
+    the descriptors are the same, and peak memory stops growing with the batch. Per-cloud cost
+    rises in small groups (per-operation overhead): on a 2-core CPU, 2-cloud groups cost 34 ms
+    per cloud, 4-cloud groups 29-32 ms and 6-16-cloud groups 27-29 ms; at batch 16, groups of
+    4 x 4, 6 + 5 + 5, 8 + 8 and one group of 16 ran within 2 % of each other (best of 6).
+    ``None`` turns it off.
     """
 
     #: About five 4096-point submaps at voxel size 0.01.
