@@ -194,12 +194,13 @@ def test_weight_gradient_without_input_gradient(k, s):
     torch.testing.assert_close(conv.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("need_x", [True, False])
+@pytest.mark.parametrize("grads", ["both", "weight", "input"])
 @pytest.mark.parametrize("k,s", [(3, 1), (5, 1), (3, 2), (2, 2)])
-def test_small_product_buffers_match_dense(monkeypatch, k, s, need_x):
+def test_small_product_buffers_match_dense(monkeypatch, k, s, grads):
     """Many segment-sum runs (a product buffer of 8 rows): every run boundary, with and
     without couples (stride-1 maps have them, strided maps do not), still sums to the dense
-    conv, forward and backward."""
+    conv, forward and backward (both gradients, the weight's alone, the input's alone through
+    the transposed map)."""
     from transloc3d.sparse import functional
 
     monkeypatch.setattr(functional, "PRODUCT_BUFFER_BYTES", 8 * 4 * 4)
@@ -208,13 +209,15 @@ def test_small_product_buffers_match_dense(monkeypatch, k, s, need_x):
     out_set, kmap = (x.cset, km.submanifold_map(x.cset, k, 1)) if s == 1 else conv.kernel_map(x)
     assert kmap.couples == (s == 1)
     assert len(kmap.segment_chunks(2, functional._chunk_pairs(4))) > 3
+    need_x, need_w = grads != "weight", grads != "input"
     feats = x.feats.clone().requires_grad_(need_x)
-    y = sparse_conv(feats, conv.weight, kmap, method="pairs")
-    w_dense = conv.weight.detach().clone().requires_grad_(True)
+    weight = conv.weight.detach().clone().requires_grad_(need_w)
+    y = sparse_conv(feats, weight, kmap, method="pairs")
+    w_dense = conv.weight.detach().clone().requires_grad_(need_w)
     f_dense = x.feats.clone().requires_grad_(need_x)
     ref = dense_conv(x.replace(f_dense), w_dense, k, s, 1, SparseTensor(out_set, y).coords)
-    params = (feats, conv.weight) if need_x else (conv.weight,)
-    ref_params = (f_dense, w_dense) if need_x else (w_dense,)
+    params = [p for p, need in ((feats, need_x), (weight, need_w)) if need]
+    ref_params = [p for p, need in ((f_dense, need_x), (w_dense, need_w)) if need]
     assert_same_outputs_and_grads(y, ref, params, ref_params)
 
 
