@@ -109,6 +109,17 @@ def gemm_peak_gflops(device: torch.device, n: int = 4096, reps: int = 5) -> floa
     return 2 * n**3 / best / 1e9
 
 
+def settle_peak(device: torch.device, first: float, reps: int = 5) -> dict:
+    """The run's GEMM peak: measured again after the timings, the higher of the two readings
+    (a neighbour's burst during one reading would otherwise flatter every percentage)."""
+    last = gemm_peak_gflops(device, reps=reps)
+    return {
+        "gemm_peak_gflops": max(first, last),
+        "gemm_peak_gflops_start": first,
+        "gemm_peak_gflops_end": last,
+    }
+
+
 def environment(device: torch.device) -> dict:
     return {
         "python": platform.python_version(),

@@ -6,7 +6,8 @@ For each model (the paper's configs) on the real submaps of ../shared/data/real_
 to fill the batch: inference at batches 1, 16 and 64 (--quick: 1 and 16) end to end (quantise +
 forward, as ``model.embed``; kernel maps are built afresh for every batch) and forward only, the
 forward's FLOPs (``transloc3d.models.count_flops``: 2 x multiply-adds of every convolution pair
-and linear map) and the achieved FLOP/s against the fp32 GEMM peak measured in the same run; a
+and linear map) and the achieved FLOP/s against the fp32 GEMM peak measured in the same run
+(before and after the timings; the higher reading counts); a
 training step (forward, triplet loss, backward, Adam) at batch 32 (--quick: 8). Times are
 medians after a warm-up (inference rows also give the best repeat). Peak memory is what one
 call adds (common.peak_memory_mib), measured after every timing. Results go to
@@ -30,6 +31,7 @@ from common import (  # noqa: E402
     gemm_peak_gflops,
     load_real_submaps,
     peak_memory_mib,
+    settle_peak,
     time_reps,
     timeit,
     write_json,
@@ -74,11 +76,17 @@ def bench_inference(model, clouds, device, reps, peak):
         "quantise_ms": 1e3 * t_quantise,
         "gflop_per_cloud": flops / b / 1e9,
         "gflop_per_s": flops / t_forward / 1e9,
-        "pct_of_gemm_peak": 100 * flops / t_forward / 1e9 / peak,
-        "pct_of_gemm_peak_best_rep": 100 * flops / t_best / 1e9 / peak,
+        "gflop_per_s_best_rep": flops / t_best / 1e9,
     }
+    set_pct(row, peak)
 
     return row, lambda: peak_memory_mib(embed, device)
+
+
+def set_pct(row: dict, peak: float) -> None:
+    """The row's percentages of the GEMM peak ``peak``."""
+    row["pct_of_gemm_peak"] = 100 * row["gflop_per_s"] / peak
+    row["pct_of_gemm_peak_best_rep"] = 100 * row["gflop_per_s_best_rep"] / peak
 
 
 def bench_train(model, clouds, device, reps):
@@ -145,6 +153,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:>10} train batch {train_batch}: {row['step_s']:.2f} s/step "
             f"({row['clouds_per_s']:.1f} clouds/s)"
         )
+    peaks = settle_peak(device, peak, reps=3 if args.quick else 5)
+    print(
+        f"fp32 GEMM peak after the timings: {peaks['gemm_peak_gflops_end']:.0f} GFLOP/s; "
+        f"percentages below use the higher, {peaks['gemm_peak_gflops']:.0f}"
+    )
+    for row in rows:
+        if row["kind"] == "inference":
+            set_pct(row, peaks["gemm_peak_gflops"])
     # After every timing: exact_rss_mode slows allocation down.
     if device.type == "cuda" or exact_rss_mode():
         for row, memory in zip(rows, memory_checks, strict=True):
@@ -156,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows
         if r["model"] == "transloc3d" and r["kind"] == "inference" and r["batch"] == 16
     ]
-    summary = {"gemm_peak_gflops": peak}
+    summary = dict(peaks)
     if at16:
         pct = at16[0]["pct_of_gemm_peak"]
         # The target is judged on the median repeat; the best one is reported beside it.

@@ -45,9 +45,15 @@ def sparse_conv_table(payload: dict) -> str:
 
 def _header(payload: dict) -> str:
     env, summary = payload["environment"], payload["summary"]
+    start, end = summary.get("gemm_peak_gflops_start"), summary.get("gemm_peak_gflops_end")
+    when = (
+        "measured in the same run"
+        if start is None  # results of older runs: one reading, before the timings
+        else f"the higher of {start:.0f} before and {end:.0f} after the timings"
+    )
     return (
         f"`{env['command']}` — torch {env['torch']}, {env['threads']} threads, {env['device']}, "
-        f"fp32 GEMM peak {summary['gemm_peak_gflops']:.0f} GFLOP/s (measured in the same run)"
+        f"fp32 GEMM peak {summary['gemm_peak_gflops']:.0f} GFLOP/s ({when})"
     )
 
 

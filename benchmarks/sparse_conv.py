@@ -6,7 +6,8 @@ For batches of 1, 8 and 32 real submaps voxelised at 0.01 it times the stem's ow
 (conv0: k5 stride 1, 1 -> 64; conv1: k2 stride 2, 64 -> 64) and the 64 -> 64 k3 and k5 stride-1
 convolutions on the stem's stride-2 voxels: kernel-map build, forward (map included, and with the
 map cached), forward + backward, peak memory, achieved GFLOP/s on the pairs computed against the
-fp32 GEMM peak measured in the same run, and spconv's forward time (its kernel map included)
+fp32 GEMM peak measured in the same run (before and after the timings; the higher reading
+counts), and spconv's forward time (its kernel map included)
 in the same run. Results go to benchmarks/results/sparse_conv[_DEVICE].json.
 """
 
@@ -26,6 +27,7 @@ from common import (  # noqa: E402
     gemm_peak_gflops,
     load_real_submaps,
     peak_memory_mib,
+    settle_peak,
     timeit,
     write_json,
 )
@@ -66,6 +68,12 @@ def _spconv_layer(k: int, s: int, cin: int, device):
     else:
         layer = spconv.SparseConv3d(cin, C, k, s, bias=False)
     return layer.to(device)
+
+
+def set_pct(row: dict, peak: float) -> None:
+    """The row's percentages of the GEMM peak ``peak``."""
+    row["forward_pct_of_gemm_peak"] = 100 * row["forward_gflops"] / peak
+    row["forward_backward_pct_of_gemm_peak"] = 100 * row["forward_backward_gflops"] / peak
 
 
 def bench_layer(name, x_stem, x_s2, device, reps, peak):
@@ -121,8 +129,7 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
         forward_backward_gflops=(flops_fwd + flops_bwd) / t_fb / 1e9,
         forward_gflops_map_included=flops_fwd / t_fwd / 1e9,
     )
-    row["forward_pct_of_gemm_peak"] = 100 * row["forward_gflops"] / peak
-    row["forward_backward_pct_of_gemm_peak"] = 100 * row["forward_backward_gflops"] / peak
+    set_pct(row, peak)
 
     def memory():
         # Run after every timing of the run: see common.exact_rss_mode.
@@ -195,12 +202,19 @@ def main(argv=None) -> int:
                 + f"  fwd+bwd {row['forward_backward_ms']:7.2f} ms "
                 f"= {row['forward_backward_pct_of_gemm_peak']:4.1f}% of peak"
             )
+    peaks = settle_peak(device, peak)
+    print(
+        f"fp32 GEMM peak after the timings: {peaks['gemm_peak_gflops_end']:.1f} GFLOP/s; "
+        f"percentages use the higher, {peaks['gemm_peak_gflops']:.1f}"
+    )
+    for row in rows:
+        set_pct(row, peaks["gemm_peak_gflops"])
     if device.type == "cuda" or exact_rss_mode():
         for memory in memory_checks:
             memory()
     k5 = [r for r in rows if r["layer"] == "k5_s1" and r["batch"] == max(batches)]
     summary = {
-        "gemm_peak_gflops": peak,
+        **peaks,
         "max_ratio_forward_vs_spconv": max(
             (r["ratio_forward_vs_spconv"] for r in rows if "ratio_forward_vs_spconv" in r),
             default=None,

@@ -236,3 +236,22 @@ def test_submanifold_maps_pair_each_offset_with_its_mirror():
     i = torch.arange(3)
     with pytest.raises(ValueError, match="couples"):
         km.KernelMap([(0, i, i), (1, i[:2], i[:2])], 3, 3, couples=True)
+
+
+@pytest.mark.parametrize("k,s", [(3, 3), (5, 5), (4, 4), (3, 2), (5, 3)])
+def test_kernels_as_wide_as_the_stride_match_dense(k, s):
+    """An odd kernel stays centred even when it is as wide as the stride (not a 2x2x2-style
+    block of children); even ones are blocks."""
+    torch.manual_seed(k * 10 + s)
+    x = random_batch(seed=41 + k + s)
+    conv = SparseConv3d(3, 2, k, stride=s).double()
+    feats = x.feats.clone().requires_grad_(True)
+    y = conv(x.replace(feats))
+    f_dense = x.feats.clone().requires_grad_(True)
+    w_dense = conv.weight.detach().clone().requires_grad_(True)
+    ref = dense_conv(x.replace(f_dense), w_dense, k, s, 1, y.coords)
+    torch.testing.assert_close(y.feats, ref, rtol=1e-6, atol=1e-6)
+    (y.feats * ref.detach()).sum().backward()
+    (ref * ref.detach()).sum().backward()
+    torch.testing.assert_close(feats.grad, f_dense.grad, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(conv.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)

@@ -19,6 +19,8 @@ import torch
 AXIS_BITS = 16
 BATCH_BITS = 15
 _BIAS = 1 << (AXIS_BITS - 1)
+#: The bias added to every axis in a key (keys of negative coordinates keep their order).
+COORD_BIAS = _BIAS
 #: Largest |coordinate| accepted, in finest-voxel units. The margin below the 16-bit field keeps
 #: every kernel offset applied during a search inside the field, so keys never carry into the
 #: neighbouring axis.
@@ -70,6 +72,22 @@ def unpack_keys(keys: torch.Tensor) -> torch.Tensor:
     out[:, 2] = ((keys >> AXIS_BITS) & mask) - _BIAS
     out[:, 3] = (keys & mask) - _BIAS
     return out.to(torch.int32)
+
+
+def is_power_of_two(n: int) -> bool:
+    return n > 0 and n & (n - 1) == 0
+
+
+def coarse_key_mask(stride: int) -> int:
+    """For a power-of-two ``stride``: ``key & mask`` is the key of (b, floor(c / stride) *
+    stride). The axis bias (2^15) is a multiple of the stride, so clearing an axis field's low
+    bits floors the coordinate itself (two's complement: c & -stride), with no carry: one
+    operation on the packed keys instead of a division per axis."""
+    if not is_power_of_two(stride) or stride > _BIAS:
+        raise ValueError(f"stride must be a power of two up to {_BIAS}, got {stride}")
+    field = ((1 << AXIS_BITS) - 1) & ~(stride - 1)
+    batch = ((1 << BATCH_BITS) - 1) << (3 * AXIS_BITS)
+    return batch | (field << (2 * AXIS_BITS)) | (field << AXIS_BITS) | field
 
 
 def offset_key(offset: torch.Tensor) -> torch.Tensor:
@@ -179,9 +197,16 @@ class CoordinateSet:
         key = ("down", factor)
         if key not in self.cache:
             s = self.stride * factor
-            c = self.coords.to(torch.int64)
-            coarse = torch.cat([c[:, :1], torch.div(c[:, 1:], s, rounding_mode="floor") * s], 1)
-            keys, inverse = torch.unique(pack_keys(coarse), sorted=True, return_inverse=True)
+            if is_power_of_two(s) and s <= _BIAS:
+                keys, inverse = torch.unique(
+                    self.sorted_keys & coarse_key_mask(s), sorted=True, return_inverse=True
+                )
+                inverse = torch.empty_like(inverse).index_copy_(0, self.perm, inverse)
+            else:
+                c = self.coords.to(torch.int64)
+                coarse = torch.div(c[:, 1:], s, rounding_mode="floor") * s
+                coarse = torch.cat([c[:, :1], coarse], 1)
+                keys, inverse = torch.unique(pack_keys(coarse), sorted=True, return_inverse=True)
             out = CoordinateSet(
                 unpack_keys(keys),
                 s,

@@ -8,7 +8,8 @@ Two builders give identical maps:
 
 * ``grid``: a dense table of the occupied (batch, x, y) columns plus a column-by-z grid of voxel
   rows. Every look-up is then an array index, with no search; the tables stay small because only
-  occupied columns get a z row. Used whenever they fit in a memory budget.
+  occupied columns get a z row. Used whenever they fit in a memory budget; the maps of several
+  kernels on one set share one grid.
 * ``search``: binary search of the packed keys (``torch.searchsorted``), for any coordinate range.
 
 Stride-1 odd kernels on one set only look up the offsets before the centre: voxel i sees j
@@ -17,12 +18,20 @@ through offset d exactly when j sees i through -d, so the other half is the same
 
 from __future__ import annotations
 
+import copy
 import itertools
 from dataclasses import dataclass, field
 
 import torch
 
-from transloc3d.sparse.coords import CoordinateSet, offset_key, pack_keys
+from transloc3d.sparse.coords import (
+    AXIS_BITS,
+    COORD_BIAS,
+    CoordinateSet,
+    is_power_of_two,
+    offset_key,
+    pack_keys,
+)
 
 #: Above this many entries in the grid builder's tables the search builder is used instead.
 GRID_BUDGET = 1 << 26
@@ -33,6 +42,15 @@ def kernel_axis_offsets(kernel_size: int) -> list[int]:
     centred for odd kernels, 0..k-1 for even ones (the 2^3 block of a stride-2 conv)."""
     lo = -((kernel_size - 1) // 2) if kernel_size % 2 else 0
     return list(range(lo, lo + kernel_size))
+
+
+def sort_keys(rows: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """The narrowest integer keys ordered as ``rows`` (values in [0, ``n_rows``)): PyTorch sorts
+    integers by radix, so its cost follows the key's width (measured on CPU: int16 keys sort
+    1.7x faster than int32, int32 2x faster than int64)."""
+    if n_rows <= 1 << 16:
+        return (rows - (1 << 15)).to(torch.int16)
+    return rows.to(torch.int32) if n_rows <= 1 << 31 else rows
 
 
 def kernel_offsets(kernel_size: int) -> torch.Tensor:
@@ -54,6 +72,10 @@ class KernelMap:
     as in every stride-1 odd kernel map), and the engine runs each couple as one batched GEMM
     of two matrices (``torch.bmm``), one per thread instead of two threads splitting each GEMM:
     measured 8-12 % faster forward and 13-14 % faster backward passes on CPU.
+
+    Maps made by :meth:`from_flat` hold all input rows (and all output rows) in one tensor whose
+    consecutive slices are the groups: the rows of a couple or of a run of groups are then
+    views, not concatenated copies.
     """
 
     pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
@@ -66,6 +88,44 @@ class KernelMap:
     _rows: dict = field(init=False, default_factory=dict, repr=False)
     _transposed: KernelMap | None = field(init=False, default=None, repr=False)
     _table: NeighborTable | None = field(init=False, default=None, repr=False)
+    #: (input rows, output rows, first pair of every group and the end), set by from_flat.
+    _flat: tuple[torch.Tensor, torch.Tensor, list[int]] | None = field(
+        init=False, default=None, repr=False
+    )
+
+    @classmethod
+    def from_flat(
+        cls,
+        weight_rows: list[int],
+        rows_in: torch.Tensor,
+        rows_out: torch.Tensor,
+        sizes: list[int],
+        n_in: int,
+        n_out: int,
+        identity: int | None = None,
+        couples: bool = False,
+    ) -> KernelMap:
+        """A map whose group g has weight row ``weight_rows[g]`` and the next ``sizes[g]``
+        entries of ``rows_in`` / ``rows_out`` (int64, one pair per position), in order."""
+        if len(weight_rows) != len(sizes) or sum(sizes) != rows_in.numel():
+            raise ValueError("weight_rows and sizes must describe every pair of rows_in once")
+        if rows_out.shape != rows_in.shape:
+            raise ValueError("rows_in and rows_out must hold one entry per pair")
+        ins, outs = torch.split(rows_in, sizes), torch.split(rows_out, sizes)
+        kmap = cls(list(zip(weight_rows, ins, outs, strict=True)), n_in, n_out, identity, couples)
+        # Empty groups are dropped: the kept ones still tile the flat tensors without gaps.
+        starts = [0]
+        for _, i, _ in kmap.pairs:
+            starts.append(starts[-1] + i.numel())
+        kmap._flat = (rows_in, rows_out, starts)
+        return kmap
+
+    def _rows_of(self, side: int, a: int, b: int) -> torch.Tensor:
+        """The rows of ``side`` (1: inputs, 2: outputs) of groups a..b, concatenated."""
+        if self._flat is not None:
+            starts = self._flat[2]
+            return self._flat[side - 1][starts[a] : starts[b]]
+        return torch.cat([self.pairs[g][side] for g in range(a, b)])
 
     def __post_init__(self):
         if self.couples:
@@ -93,10 +153,7 @@ class KernelMap:
         if not self.couples:
             raise ValueError("this map has no couples")
         if side not in self._rows:
-            pairs = self.pairs
-            self._rows[side] = [
-                torch.cat([a[side], b[side]]) for a, b in zip(pairs[::2], pairs[1::2])
-            ]
+            self._rows[side] = [self._rows_of(side, g, g + 2) for g in range(0, len(self.pairs), 2)]
         return self._rows[side]
 
     def segment_chunks(
@@ -126,9 +183,8 @@ class KernelMap:
             n_rows = self.n_in if side == 1 else self.n_out
             chunks = []
             for a, b in runs:
-                rows = torch.cat([self.pairs[g][side] for g in range(a, b)])
-                # int32 keys sort about twice as fast; row counts are far below 2^31.
-                order = torch.argsort(rows.to(torch.int32), stable=True)
+                rows = self._rows_of(side, a, b)
+                order = torch.argsort(sort_keys(rows, n_rows), stable=True)
                 counts = torch.bincount(rows, minlength=n_rows)
                 offsets = torch.cumsum(counts, 0) - counts
                 chunks.append((a, b, order, offsets))
@@ -161,13 +217,26 @@ class KernelMap:
         """The same pairs with input and output swapped (for transposed convolutions and input
         gradients). Cached."""
         if self._transposed is None:
-            t = KernelMap(
-                [(w, o, i) for w, i, o in self.pairs],
-                self.n_out,
-                self.n_in,
-                self.identity,
-                self.couples,
-            )
+            if self._flat is not None:
+                rows_in, rows_out, starts = self._flat
+                t = KernelMap.from_flat(
+                    [w for w, _, _ in self.pairs],
+                    rows_out,
+                    rows_in,
+                    [b - a for a, b in zip(starts, starts[1:])],
+                    self.n_out,
+                    self.n_in,
+                    self.identity,
+                    self.couples,
+                )
+            else:
+                t = KernelMap(
+                    [(w, o, i) for w, i, o in self.pairs],
+                    self.n_out,
+                    self.n_in,
+                    self.identity,
+                    self.couples,
+                )
             t._transposed = self
             self._transposed = t
         return self._transposed
@@ -294,13 +363,13 @@ class _Grid:
     owns ``ez`` consecutive cells (one per z) of a cell array, plus one all-empty column that
     answers every look-up into an unoccupied column. ``slots`` is the cell of every input row;
     ``starts(xy)`` the first cell of every output's k-cell z window in each (x, y) column
-    offset. Build with :meth:`make`, which returns ``None`` beyond :data:`GRID_BUDGET`.
+    offset. Build with :meth:`make` (``None`` beyond :data:`GRID_BUDGET`), then pick the
+    kernel with :meth:`for_kernel`: the tables only depend on the padding, so kernels that
+    fit it share them.
     """
 
     @classmethod
-    def make(cls, src: CoordinateSet, dst: CoordinateSet, k: int, dilation: int, unit: int):
-        axis = kernel_axis_offsets(k)
-        pad = max(abs(axis[0]), abs(axis[-1])) * dilation
+    def make(cls, src: CoordinateSet, dst: CoordinateSet, pad: int, unit: int):
         lo, (ex, ey, ez) = _grid_extent(src, dst, unit, pad)
         n_batch = max(src.batch_size, dst.batch_size)
         if n_batch * ex * ey > GRID_BUDGET:
@@ -317,8 +386,8 @@ class _Grid:
         if (n_cols + 1) * ez > GRID_BUDGET:
             return None
         g = cls()
-        g._rows = None  # the cell array of input rows, made by the first look-up
-        g.k, g.dilation, g.axis, g.ey, g.ez = k, dilation, axis, ey, ez
+        g._shared = {}  # the cell array of input rows, made by the first look-up; shared by copies
+        g.pad, g.ey, g.ez = pad, ey, ez
         g.n_cells = (n_cols + 1) * ez
         g.n_out = len(dst)
         # Tables fit int32 (both are below GRID_BUDGET entries), which halves their traffic.
@@ -330,8 +399,30 @@ class _Grid:
         g.slots[src.perm] = col_id * ez + sz
         dcol, dz = grid_pos(dst.coords)
         g.dcol = dcol.to(torch.int32)
-        g.dz = (dz + axis[0] * dilation).to(torch.int32)
+        g.dz0 = dz.to(torch.int32)
         return g
+
+    @staticmethod
+    def pad_of(k: int, dilation: int) -> int:
+        axis = kernel_axis_offsets(k)
+        return max(abs(axis[0]), abs(axis[-1])) * dilation
+
+    def for_kernel(self, k: int, dilation: int) -> _Grid:
+        """These tables (shared) set up for look-ups of a k^3 kernel of ``dilation``."""
+        if self.pad_of(k, dilation) > self.pad:
+            raise ValueError(f"a {k}^3 kernel of dilation {dilation} needs more grid padding")
+        g = copy.copy(self)
+        g.k, g.dilation, g.axis = k, dilation, kernel_axis_offsets(k)
+        g.dz = self.dz0 + g.axis[0] * dilation
+        return g
+
+    def cells_of_rows(self) -> torch.Tensor:
+        """(n_cells,) int32 input row of every cell, or -1 (made once, shared)."""
+        if "rows" not in self._shared:
+            rows = torch.full((self.n_cells,), -1, dtype=torch.int32, device=self.dcol.device)
+            rows[self.slots] = torch.arange(len(self.slots), dtype=torch.int32, device=rows.device)
+            self._shared["rows"] = rows
+        return self._shared["rows"]
 
     def starts(self, xy: list[int], out_major: bool = False) -> torch.Tensor:
         """(n_xy, n_out) (or (n_out, n_xy)) first cells of the z windows."""
@@ -350,14 +441,40 @@ class _Grid:
         inner = cells.stride()[1:]
         return cells.as_strided(size, (cells.stride(0), self.dilation * cells.stride(0), *inner))
 
+    def lookup_by_z(self, xy: list[int]) -> torch.Tensor:
+        """(k, n_xy, n_out): :meth:`lookup` laid out z offset first, as the groups of a map.
+        One gather per z offset from a shifted view of the cells, instead of a transposing
+        copy of the windows (measured 1.7x faster at 7k voxels, the same at 60k)."""
+        starts = self.starts(xy).view(-1)
+        cells = self.cells_of_rows()
+        out = torch.empty(self.k, len(xy), self.n_out, dtype=cells.dtype, device=cells.device)
+        for j in range(self.k):
+            torch.index_select(cells[j * self.dilation :], 0, starts, out=out[j].view(-1))
+        return out
+
     def lookup(self, xy: list[int]) -> torch.Tensor:
         """(n_xy, n_out, k): the input row at every z offset of those columns, or -1."""
-        if self._rows is None:
-            rows = torch.full((self.n_cells,), -1, dtype=torch.int32, device=self.dcol.device)
-            rows[self.slots] = torch.arange(len(self.slots), dtype=torch.int32, device=rows.device)
-            self._rows = rows
-        found = self.windows(self._rows).index_select(0, self.starts(xy).view(-1))
+        found = self.windows(self.cells_of_rows()).index_select(0, self.starts(xy).view(-1))
         return found.view(len(xy), self.n_out, self.k)
+
+
+#: Least padding of a grid shared by the kernels on one set: 3^3 and 5^3 kernels use one grid.
+SHARED_PAD = 2
+
+
+def _grid(src, dst, kernel_size: int, dilation: int, unit: int) -> _Grid | None:
+    """The grid tables for a kernel, shared through ``src``'s cache when ``dst`` is ``src``
+    (submanifold maps: the ARF's 3^3 and 5^3 maps on one set build one grid)."""
+    pad = _Grid.pad_of(kernel_size, dilation)
+    if src is not dst:
+        grid = _Grid.make(src, dst, pad, unit)
+    else:
+        pad = max(pad, SHARED_PAD)
+        key = ("grid", unit, pad)
+        if key not in src.cache:
+            src.cache[key] = _Grid.make(src, dst, pad, unit)
+        grid = src.cache[key]
+    return None if grid is None else grid.for_kernel(kernel_size, dilation)
 
 
 def build_grid(
@@ -374,7 +491,7 @@ def build_grid(
     offsets are ``kernel_axis_offsets * dilation``. ``weight_rows`` restricts the offsets looked
     up (default: all).
     """
-    grid = _Grid.make(src, dst, kernel_size, dilation, unit)
+    grid = _grid(src, dst, kernel_size, dilation, unit)
     if grid is None:
         return None
     k = kernel_size
@@ -390,7 +507,7 @@ def build_grid(
     for b0 in range(0, len(xy_all), block):
         xy = xy_all[b0 : b0 + block]
         # (k, n_xy * n_out): for every z offset, the input row each look-up finds, or -1.
-        table = grid.lookup(xy).permute(2, 0, 1).reshape(k, -1).contiguous()
+        table = grid.lookup_by_z(xy).view(k, -1)
         flat = (table >= 0).view(-1).nonzero().squeeze(1)
         n_groups = k * len(xy)
         bounds = torch.arange(n_out, n_groups * n_out, n_out, device=table.device)
@@ -410,7 +527,7 @@ def submanifold_table(cset: CoordinateSet, kernel_size: int, dilation: int) -> N
     the pairs map when the grid does not fit). Cached on ``cset``."""
     key = ("table", kernel_size, dilation)
     if key not in cset.cache:
-        grid = _Grid.make(cset, cset, kernel_size, dilation, cset.stride)
+        grid = _grid(cset, cset, kernel_size, dilation, cset.stride)
         if grid is None:
             kmap = submanifold_map(cset, kernel_size, dilation)
             table = kmap.neighbor_table(kernel_size**3, cset.device)
@@ -441,8 +558,14 @@ def submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ker
             half = _map(cset, cset, kernel_size, dilation, list(range(kv // 2)))
             # Offset -d has weight row kv-1-k and the same pairs as d, swapped: each offset
             # and its mirror make a couple of equal size.
-            pairs = [g for w, i, o in half.pairs for g in ((w, i, o), (kv - 1 - w, o, i))]
-            kmap = KernelMap(pairs, len(cset), len(cset), identity=kv // 2, couples=True)
+            weights = [v for w, _, _ in half.pairs for v in (w, kv - 1 - w)]
+            sizes = [i.numel() for _, i, _ in half.pairs for _ in (0, 1)]
+            none = torch.empty(0, dtype=torch.int64, device=cset.device)
+            rows_in = torch.cat([none, *(t for _, i, o in half.pairs for t in (i, o))])
+            rows_out = torch.cat([none, *(t for _, i, o in half.pairs for t in (o, i))])
+            kmap = KernelMap.from_flat(
+                weights, rows_in, rows_out, sizes, len(cset), len(cset), kv // 2, couples=True
+            )
         else:
             kmap = _map(cset, cset, kernel_size, dilation)
         cset.cache[key] = kmap
@@ -456,7 +579,7 @@ def strided_map(
     key = ("kmap", kernel_size, stride, dilation)
     if key not in cset.cache:
         out, parent_row = cset.downsample(stride)
-        if kernel_size == stride and dilation == 1:
+        if _is_block(kernel_size, stride, dilation):
             kmap = _block_map(cset, out, parent_row, kernel_size)
         else:
             kmap = _map(cset, out, kernel_size, dilation)
@@ -464,20 +587,35 @@ def strided_map(
     return cset.cache[key]
 
 
+def _is_block(kernel_size: int, stride: int, dilation: int) -> bool:
+    """Whether every input voxel feeds exactly one output: an even kernel (offsets 0..k-1) as
+    wide as the stride. An odd kernel is centred, so even at k == stride it is not a block."""
+    return kernel_size == stride and dilation == 1 and kernel_size % 2 == 0
+
+
 def _block_map(src: CoordinateSet, dst: CoordinateSet, parent_row: torch.Tensor, k: int):
     """Kernel == stride: every input voxel feeds exactly one output, through offset
     (c - parent) / input_stride; no search needed."""
-    rel = torch.div(
-        src.coords[:, 1:].to(torch.int64) - dst.coords[parent_row, 1:].to(torch.int64),
-        src.stride,
-        rounding_mode="floor",
-    )
-    gid = (rel[:, 0] * k + rel[:, 1]) * k + rel[:, 2]
-    order = torch.argsort(gid, stable=True)
+    s = src.stride
+    if is_power_of_two(k) and is_power_of_two(s) and s * k <= COORD_BIAS:
+        # The offset along an axis is bits log2(s).. of the axis field (its bias is a multiple
+        # of s * k): read straight off the packed keys, no division.
+        keys, low, m = pack_keys(src.coords), s.bit_length() - 1, k - 1
+        gid = (keys >> (2 * AXIS_BITS + low)) & m
+        gid = gid.mul_(k).add_((keys >> (AXIS_BITS + low)) & m)
+        gid = gid.mul_(k).add_((keys >> low) & m)
+    else:
+        rel = torch.div(
+            src.coords[:, 1:].to(torch.int64) - dst.coords[parent_row, 1:].to(torch.int64),
+            s,
+            rounding_mode="floor",
+        )
+        gid = (rel[:, 0] * k + rel[:, 1]) * k + rel[:, 2]
+    order = torch.argsort(sort_keys(gid, k**3), stable=True)
     counts = torch.bincount(gid, minlength=k**3).tolist()
-    ins = torch.split(order, counts)
-    pairs = [(w, i, parent_row[i]) for w, i in enumerate(ins)]
-    return KernelMap(pairs, len(src), len(dst))
+    return KernelMap.from_flat(
+        list(range(k**3)), order, parent_row[order], counts, len(src), len(dst)
+    )
 
 
 def transposed_map(
@@ -488,7 +626,7 @@ def transposed_map(
     # The cached value keeps ``fine`` alive, so its id cannot be reused by another set.
     key = ("tkmap", id(fine), kernel_size, stride, dilation)
     if key not in coarse.cache:
-        if kernel_size == stride and dilation == 1 and coarse.parent is fine:
+        if _is_block(kernel_size, stride, dilation) and coarse.parent is fine:
             _, kmap = strided_map(fine, kernel_size, stride, dilation)
             kmap = kmap.transposed()
         else:

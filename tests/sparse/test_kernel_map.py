@@ -1,0 +1,142 @@
+"""Kernel-map internals: sort keys, flat maps (groups as views), grids shared between kernels."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tests.sparse.helpers import random_batch
+from transloc3d.sparse import SparseConv3d, SparseTensor
+from transloc3d.sparse import kernel_map as km
+
+
+def _pairs(kmap: km.KernelMap) -> set[tuple[int, int, int]]:
+    return {(w, int(p), int(q)) for w, i, o in kmap.groups() for p, q in zip(i, o)}
+
+
+@pytest.mark.parametrize("n_rows", [1, 2, 300, 1 << 16, (1 << 16) + 1, 70000])
+def test_sort_keys_sort_like_the_rows(n_rows):
+    g = torch.Generator().manual_seed(n_rows)
+    rows = torch.randint(0, n_rows, (5000,), generator=g)
+    rows[:2] = torch.tensor([0, n_rows - 1])  # both ends of the range
+    keys = km.sort_keys(rows, n_rows)
+    assert keys.dtype == (torch.int16 if n_rows <= 1 << 16 else torch.int32)
+    expected = torch.argsort(rows, stable=True)
+    assert torch.equal(torch.argsort(keys, stable=True), expected)
+
+
+def _storage(t: torch.Tensor) -> int:
+    return t.untyped_storage().data_ptr()
+
+
+def test_flat_maps_keep_groups_and_couples_as_views():
+    x = random_batch(seed=31)
+    kmap = km.submanifold_map(x.cset, 3, 1)
+    rows_in, rows_out, starts = kmap._flat
+    assert starts[-1] == rows_in.numel() == sum(i.numel() for _, i, _ in kmap.pairs)
+    for (_, i, o), a in zip(kmap.pairs, starts, strict=False):
+        assert _storage(i) == _storage(rows_in) and _storage(o) == _storage(rows_out)
+        assert torch.equal(i, rows_in[a : a + i.numel()])
+    for c, (ri, ro) in enumerate(zip(kmap.couple_rows(1), kmap.couple_rows(2), strict=True)):
+        (_, ia, oa), (_, ib, ob) = kmap.pairs[2 * c], kmap.pairs[2 * c + 1]
+        assert torch.equal(ri, torch.cat([ia, ib])) and torch.equal(ro, torch.cat([oa, ob]))
+        assert _storage(ri) == _storage(rows_in)
+    # The same groups as copies (no flat layout) give the same segment-sum plans.
+    copies = km.KernelMap(
+        [(w, i.clone(), o.clone()) for w, i, o in kmap.pairs],
+        kmap.n_in,
+        kmap.n_out,
+        kmap.identity,
+        kmap.couples,
+    )
+    assert copies._flat is None
+    for side in (1, 2):
+        for limit in (5, 64, 1 << 19):
+            for got, ref in zip(
+                kmap.segment_chunks(side, limit), copies.segment_chunks(side, limit), strict=True
+            ):
+                assert got[:2] == ref[:2]
+                assert torch.equal(got[2], ref[2]) and torch.equal(got[3], ref[3])
+    t = kmap.transposed()
+    assert t._flat is not None and t.couples
+    for (wt, it, ot), (w, i, o) in zip(t.pairs, kmap.pairs, strict=True):
+        assert wt == w and torch.equal(it, o) and torch.equal(ot, i)
+
+
+def test_from_flat_rejects_sizes_that_do_not_cover_the_rows():
+    i = torch.arange(4)
+    with pytest.raises(ValueError, match="every pair"):
+        km.KernelMap.from_flat([0, 1], i, i, [1, 2], 4, 4)
+    with pytest.raises(ValueError, match="every pair"):
+        km.KernelMap.from_flat([0], i, i, [2, 2], 4, 4)
+    with pytest.raises(ValueError, match="one entry per pair"):
+        km.KernelMap.from_flat([0, 1], i, i[:3], [2, 2], 4, 4)
+    # Empty groups are dropped and the kept ones still index the right rows.
+    kmap = km.KernelMap.from_flat([0, 1, 2], i, i.flip(0), [2, 0, 2], 4, 4)
+    assert [w for w, _, _ in kmap.pairs] == [0, 2]
+    assert torch.equal(kmap._rows_of(2, 1, 2), torch.tensor([1, 0]))
+
+
+def test_kernels_on_one_set_share_one_grid():
+    x = random_batch(seed=33)
+    cset = x.cset
+    for k, d in ((3, 1), (5, 1), (3, 2)):  # all fit the shared padding of 2
+        kmap = km.submanifold_map(cset, k, d)
+        search = km.build_search(cset, cset, k, d, d * cset.stride)
+        # The centre's (i, i) pairs are not stored: the identity GEMM covers them.
+        assert _pairs(kmap) == {p for p in _pairs(search) if p[0] != kmap.identity}
+    grids = [key for key in cset.cache if key[0] == "grid"]
+    assert grids == [("grid", cset.stride, km.SHARED_PAD)]
+    km.submanifold_map(cset, 5, 2)  # needs a padding of 4: a grid of its own
+    assert sum(1 for key in cset.cache if key[0] == "grid") == 2
+
+
+def test_grid_refuses_a_kernel_beyond_its_padding_and_looks_up_by_z():
+    x = random_batch(seed=34)
+    grid = km._Grid.make(x.cset, x.cset, 1, x.cset.stride)
+    with pytest.raises(ValueError, match="padding"):
+        grid.for_kernel(5, 1)
+    g3 = grid.for_kernel(3, 1)
+    xy = list(range(9))
+    assert torch.equal(g3.lookup_by_z(xy), g3.lookup(xy).permute(2, 0, 1))
+
+
+def test_maps_of_isolated_voxels_have_only_the_identity():
+    coords = torch.tensor([[0, 0, 0, 0], [0, 9, 9, 9], [1, 0, 0, 0]], dtype=torch.int32)
+    x = SparseTensor(coords, torch.randn(3, 2, dtype=torch.float64))
+    for k in (3, 5):
+        kmap = km.submanifold_map(x.cset, k, 1)
+        assert kmap.pairs == [] and kmap.identity == k**3 // 2 and kmap.couples
+        conv = SparseConv3d(2, 2, k).double()
+        torch.testing.assert_close(conv(x).feats, x.feats @ conv.weight[k**3 // 2])
+
+
+@pytest.mark.parametrize("in_stride,factor", [(1, 2), (2, 2), (1, 4), (1, 3), (3, 2)])
+def test_downsample_floors_every_coordinate(in_stride, factor):
+    """Power-of-two strides take the packed-key path, others divide: both floor negatives."""
+    x = random_batch(seed=35 + factor, stride=in_stride)
+    out, parent = x.cset.downsample(factor)
+    s = in_stride * factor
+    c = x.coords.to(torch.int64)
+    floored = torch.cat([c[:, :1], torch.div(c[:, 1:], s, rounding_mode="floor") * s], 1)
+    assert bool((c[:, 1:] < 0).any())  # negative coordinates are exercised
+    assert out.stride == s
+    assert torch.equal(out.coords.to(torch.int64)[parent], floored)
+    assert torch.equal(torch.unique(floored, dim=0), out.coords.to(torch.int64))
+
+
+@pytest.mark.parametrize("in_stride,k", [(1, 2), (2, 2), (1, 4), (1, 6), (3, 2)])
+def test_block_maps_match_the_search_builder(in_stride, k):
+    x = random_batch(seed=36 + k, stride=in_stride)
+    out, kmap = km.strided_map(x.cset, k, k, 1)
+    assert kmap._flat is not None
+    search = km.build_search(x.cset, out, k, 1, x.cset.stride)
+    assert _pairs(kmap) == _pairs(search)
+
+
+def test_coarse_key_mask_needs_a_power_of_two():
+    from transloc3d.sparse import coords
+
+    for bad in (0, 3, 6, 1 << 16):
+        with pytest.raises(ValueError, match="power of two"):
+            coords.coarse_key_mask(bad)
