@@ -10,14 +10,17 @@ and linear map) and the achieved FLOP/s against the fp32 GEMM peak measured in t
 (before and after the timings; the higher reading counts); a
 training step (forward, triplet loss, backward, Adam) at batch 32 (--quick: 8). Times are
 medians after a warm-up (inference rows also give the best repeat). Peak memory is what one
-call adds (common.peak_memory_mib), measured after every timing. Results go to
+call adds after warm-up calls (common.peak_memory_mib), measured after every timing, each row in
+a fresh process on CPUs. Results go to
 benchmarks/results/model[_DEVICE].json.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
 import sys
 from pathlib import Path
 
@@ -44,17 +47,41 @@ MODELS = ("transloc3d", "minkloc3d")
 TARGET = 0.35  # of the GEMM peak: TransLoc3D inference at batch 16
 
 
+def embed_fn(model, clouds):
+    """One end-to-end inference call (quantise + forward), as ``model.embed`` runs it."""
+
+    def embed():
+        model.eval()
+        with torch.inference_mode():
+            return model(collate(clouds, model.config.voxel_size)[0])
+
+    return embed
+
+
+def train_step_fn(model, clouds):
+    """One training step: forward, triplet loss, backward, Adam."""
+    opt = torch.optim.Adam(model.parameters(), lr=2e-4)
+    loss_fn = torch.nn.TripletMarginLoss(margin=0.2)
+
+    def step():
+        model.train()
+        d = model(collate(clouds, model.config.voxel_size)[0])
+        loss = loss_fn(d, d.roll(1, 0), d.roll(2, 0))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return step
+
+
 def bench_inference(model, clouds, device, reps, peak):
-    """One inference row, and a function measuring its peak memory (run after all timings)."""
+    """One inference row."""
     voxel = model.config.voxel_size
 
     def quantise():
         return collate(clouds, voxel)[0]
 
-    def embed():
-        model.eval()  # the memory check runs later, after the training step
-        with torch.inference_mode():
-            return model(quantise())
+    embed = embed_fn(model, clouds)
 
     with torch.inference_mode():
         flops = count_flops(model, quantise())["total"]
@@ -79,8 +106,7 @@ def bench_inference(model, clouds, device, reps, peak):
         "gflop_per_s_best_rep": flops / t_best / 1e9,
     }
     set_pct(row, peak)
-
-    return row, lambda: peak_memory_mib(embed, device)
+    return row
 
 
 def set_pct(row: dict, peak: float) -> None:
@@ -90,23 +116,33 @@ def set_pct(row: dict, peak: float) -> None:
 
 
 def bench_train(model, clouds, device, reps):
-    opt = torch.optim.Adam(model.parameters(), lr=2e-4)
-    loss_fn = torch.nn.TripletMarginLoss(margin=0.2)
-
-    def step():
-        model.train()
-        d = model(collate(clouds, model.config.voxel_size)[0])
-        loss = loss_fn(d, d.roll(1, 0), d.roll(2, 0))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
     # Two warm-up steps: the first ones still fault in the pages of the activations and
     # gradients (seconds of system time on the 2-core VM), which a long run pays only once.
-    t = timeit(step, device, reps, warmup=2)
-    row = {"kind": "train", "batch": len(clouds), "step_s": t, "clouds_per_s": len(clouds) / t}
+    t = timeit(train_step_fn(model, clouds), device, reps, warmup=2)
+    return {"kind": "train", "batch": len(clouds), "step_s": t, "clouds_per_s": len(clouds) / t}
 
-    return row, lambda: peak_memory_mib(step, device)
+
+def memory_row(name: str, kind: str, batch: int, device: torch.device) -> float | None:
+    """Peak memory (MiB) that one call of a row adds, after warm-up calls, in this process."""
+    torch.manual_seed(0)
+    model = build_model(name).to(device)
+    clouds = batch_of([c.to(device) for c in load_real_submaps()], batch)
+    fn = embed_fn(model, clouds) if kind == "inference" else train_step_fn(model, clouds)
+    for _ in range(1 if kind == "inference" else 2):
+        fn()
+    return peak_memory_mib(fn, device)
+
+
+def memory_in_fresh_process(name: str, kind: str, batch: int, device: torch.device):
+    """:func:`memory_row` in a new Python process on CPUs: after the timings the heap of this
+    one has grown (freed blocks stay mapped), and the resident-set figures then overstated
+    inference peaks about sixfold (TransLoc3D at batch 16: +534 MiB here, 80-113 fresh). On
+    CUDA the allocator's own peak statistics are exact in-process."""
+    if device.type == "cuda":
+        return memory_row(name, kind, batch, device)
+    cmd = [sys.executable, __file__, "--memory-row", name, kind, str(batch)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])["peak_mem_mib"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,14 +151,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
     ap.add_argument("--out", type=Path, help="JSON file (default benchmarks/results/model.json)")
+    ap.add_argument(
+        "--memory-row", nargs=3, metavar=("MODEL", "KIND", "BATCH"), help=argparse.SUPPRESS
+    )
     args = ap.parse_args(argv)
+    if args.memory_row:
+        # A child of memory_in_fresh_process: RSS tracks live memory from the first allocation.
+        exact_rss_mode()
+        name, kind, batch = args.memory_row
+        mib = memory_row(name, kind, int(batch), torch.device("cpu"))
+        print(json.dumps({"peak_mem_mib": mib}))
+        return 0
     device = torch.device(args.device)
     # Both engines (and every model) are timed under the same allocator settings.
     tune_allocator()
     batches = [1, 16] if args.quick else [1, 16, 64]
     train_batch = 8 if args.quick else 32
     # More repeats at small batches: a neighbour's burst on a shared machine weighs less.
-    reps = {1: 8, 16: 7}  # per batch size; 3 above
+    reps = {1: 16, 16: 15}  # per batch size; 3 above
     if args.quick:
         reps = {b: max(2, r // 2) for b, r in reps.items()}
 
@@ -130,15 +176,14 @@ def main(argv: list[str] | None = None) -> int:
     submaps = [c.to(device) for c in load_real_submaps()]
     peak = gemm_peak_gflops(device, reps=3 if args.quick else 5)
     print(f"fp32 GEMM peak: {peak:.0f} GFLOP/s")
-    rows, memory_checks = [], []
+    rows = []
     for name in args.models:
         model = build_model(name).to(device)
         params = sum(p.numel() for p in model.parameters())
         for b in batches:
             n_reps = reps.get(b, 2 if args.quick else 3)
-            row, memory = bench_inference(model, batch_of(submaps, b), device, n_reps, peak)
+            row = bench_inference(model, batch_of(submaps, b), device, n_reps, peak)
             rows.append(row | {"model": name, "parameters": params})
-            memory_checks.append(memory)
             print(
                 f"{name:>10} batch {b:3d}: {row['clouds_per_s']:6.1f} clouds/s "
                 f"(forward {row['forward_clouds_per_s']:6.1f}), {row['gflop_per_cloud']:.2f} "
@@ -146,9 +191,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{row['pct_of_gemm_peak']:4.1f}% of peak (best of {n_reps}: "
                 f"{row['pct_of_gemm_peak_best_rep']:4.1f}%)"
             )
-        row, memory = bench_train(model, batch_of(submaps, train_batch), device, 3)
+        row = bench_train(model, batch_of(submaps, train_batch), device, 3)
         rows.append(row | {"model": name, "parameters": params})
-        memory_checks.append(memory)
         print(
             f"{name:>10} train batch {train_batch}: {row['step_s']:.2f} s/step "
             f"({row['clouds_per_s']:.1f} clouds/s)"
@@ -161,12 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         if row["kind"] == "inference":
             set_pct(row, peaks["gemm_peak_gflops"])
-    # After every timing: exact_rss_mode slows allocation down.
-    if device.type == "cuda" or exact_rss_mode():
-        for row, memory in zip(rows, memory_checks, strict=True):
-            row["peak_mem_mib"] = mem = memory()
-            shown = "n/a" if mem is None else f"+{mem:.0f} MiB"
-            print(f"{row['model']:>10} {row['kind']} batch {row['batch']}: peak memory {shown}")
+    # After every timing, each in a fresh process (see memory_in_fresh_process).
+    for row in rows:
+        row["peak_mem_mib"] = mem = memory_in_fresh_process(
+            row["model"], row["kind"], row["batch"], device
+        )
+        shown = "n/a" if mem is None else f"+{mem:.0f} MiB"
+        print(f"{row['model']:>10} {row['kind']} batch {row['batch']}: peak memory {shown}")
     at16 = [
         r
         for r in rows

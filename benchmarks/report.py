@@ -62,6 +62,11 @@ def _best(r: dict) -> str:
     return "" if best is None else f"{best:.1f} ({r['reps']} repeats)"
 
 
+def _mib(r: dict) -> str:
+    mem = r.get("peak_mem_mib")
+    return "—" if mem is None else f"{mem:.0f} MiB"
+
+
 def model_table(payload: dict) -> str:
     lines = [
         _header(payload),
@@ -76,7 +81,7 @@ def model_table(payload: dict) -> str:
         lines.append(
             f"| {r['model']} | {r['parameters'] / 1e6:.2f} M | {r['batch']} "
             f"| {r['clouds_per_s']:.1f} | {r['gflop_per_cloud']:.2f} | {r['gflop_per_s']:.0f} "
-            f"| {r['pct_of_gemm_peak']:.1f} | {_best(r)} | {r['peak_mem_mib']:.0f} MiB |"
+            f"| {r['pct_of_gemm_peak']:.1f} | {_best(r)} | {_mib(r)} |"
         )
     lines += [
         "",
@@ -88,7 +93,7 @@ def model_table(payload: dict) -> str:
         if r["kind"] == "train":
             lines.append(
                 f"| {r['model']} | | {r['batch']} | {r['step_s']:.2f} | {r['clouds_per_s']:.1f} "
-                f"| {r['peak_mem_mib']:.0f} MiB |"
+                f"| {_mib(r)} |"
             )
     return "\n".join(lines)
 
