@@ -109,15 +109,24 @@ def gemm_peak_gflops(device: torch.device, n: int = 4096, reps: int = 5) -> floa
     return 2 * n**3 / best / 1e9
 
 
-def settle_peak(device: torch.device, first: float, reps: int = 5) -> dict:
-    """The run's GEMM peak: measured again after the timings, the higher of the two readings
-    (a neighbour's burst during one reading would otherwise flatter every percentage)."""
-    last = gemm_peak_gflops(device, reps=reps)
-    return {
-        "gemm_peak_gflops": max(first, last),
-        "gemm_peak_gflops_start": first,
-        "gemm_peak_gflops_end": last,
-    }
+class PeakReadings:
+    """The fp32 GEMM peak, read several times during a run (before each block of timings and
+    after the last one); the run's peak is the highest reading. On a shared machine one
+    reading taken during a neighbour's burst would otherwise flatter every percentage."""
+
+    def __init__(self, device: torch.device, reps: int = 5):
+        self.device, self.reps, self.readings = device, reps, []
+
+    def read(self) -> float:
+        self.readings.append(gemm_peak_gflops(self.device, reps=self.reps))
+        return self.readings[-1]
+
+    @property
+    def peak(self) -> float:
+        return max(self.readings)
+
+    def summary(self) -> dict:
+        return {"gemm_peak_gflops": self.peak, "gemm_peak_readings": list(self.readings)}
 
 
 def environment(device: torch.device) -> dict:

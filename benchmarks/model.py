@@ -7,7 +7,7 @@ to fill the batch: inference at batches 1, 16 and 64 (--quick: 1 and 16) end to 
 forward, as ``model.embed``; kernel maps are built afresh for every batch) and forward only, the
 forward's FLOPs (``transloc3d.models.count_flops``: 2 x multiply-adds of every convolution pair
 and linear map) and the achieved FLOP/s against the fp32 GEMM peak measured in the same run
-(before and after the timings; the higher reading counts); a
+(read before each model's timings and after the last; the highest reading counts); a
 training step (forward, triplet loss, backward, Adam) at batch 32 (--quick: 8). Times are
 medians after a warm-up (inference rows also give the best repeat). Peak memory is what one
 call adds after warm-up calls (common.peak_memory_mib), measured after every timing, each row in
@@ -29,12 +29,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
     RESULTS,
+    PeakReadings,
     batch_of,
     environment,
-    gemm_peak_gflops,
     load_real_submaps,
     peak_memory_mib,
-    settle_peak,
     time_reps,
     timeit,
     write_json,
@@ -174,15 +173,17 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.manual_seed(0)
     submaps = [c.to(device) for c in load_real_submaps()]
-    peak = gemm_peak_gflops(device, reps=3 if args.quick else 5)
-    print(f"fp32 GEMM peak: {peak:.0f} GFLOP/s")
+    peaks = PeakReadings(device, reps=3 if args.quick else 5)
+    print(f"fp32 GEMM peak: {peaks.read():.0f} GFLOP/s")
     rows = []
-    for name in args.models:
+    for i, name in enumerate(args.models):
+        if i:
+            print(f"fp32 GEMM peak: {peaks.read():.0f} GFLOP/s")
         model = build_model(name).to(device)
         params = sum(p.numel() for p in model.parameters())
         for b in batches:
             n_reps = reps.get(b, 2 if args.quick else 3)
-            row = bench_inference(model, batch_of(submaps, b), device, n_reps, peak)
+            row = bench_inference(model, batch_of(submaps, b), device, n_reps, peaks.peak)
             rows.append(row | {"model": name, "parameters": params})
             print(
                 f"{name:>10} batch {b:3d}: {row['clouds_per_s']:6.1f} clouds/s "
@@ -197,14 +198,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:>10} train batch {train_batch}: {row['step_s']:.2f} s/step "
             f"({row['clouds_per_s']:.1f} clouds/s)"
         )
-    peaks = settle_peak(device, peak, reps=3 if args.quick else 5)
+    peaks.read()
     print(
-        f"fp32 GEMM peak after the timings: {peaks['gemm_peak_gflops_end']:.0f} GFLOP/s; "
-        f"percentages below use the higher, {peaks['gemm_peak_gflops']:.0f}"
+        f"fp32 GEMM peak readings: {', '.join(f'{p:.0f}' for p in peaks.readings)} GFLOP/s; "
+        f"percentages below use the highest, {peaks.peak:.0f}"
     )
     for row in rows:
         if row["kind"] == "inference":
-            set_pct(row, peaks["gemm_peak_gflops"])
+            set_pct(row, peaks.peak)
     # After every timing, each in a fresh process (see memory_in_fresh_process).
     for row in rows:
         row["peak_mem_mib"] = mem = memory_in_fresh_process(
@@ -217,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows
         if r["model"] == "transloc3d" and r["kind"] == "inference" and r["batch"] == 16
     ]
-    summary = dict(peaks)
+    summary = peaks.summary()
     if at16:
         pct = at16[0]["pct_of_gemm_peak"]
         # The target is judged on the median repeat; the best one is reported beside it.

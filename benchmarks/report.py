@@ -45,11 +45,12 @@ def sparse_conv_table(payload: dict) -> str:
 
 def _header(payload: dict) -> str:
     env, summary = payload["environment"], payload["summary"]
-    start, end = summary.get("gemm_peak_gflops_start"), summary.get("gemm_peak_gflops_end")
+    readings = summary.get("gemm_peak_readings")
     when = (
         "measured in the same run"
-        if start is None  # results of older runs: one reading, before the timings
-        else f"the higher of {start:.0f} before and {end:.0f} after the timings"
+        if readings is None  # results of older runs: one reading, before the timings
+        else f"the highest of {len(readings)} readings during the run, "
+        f"{min(readings):.0f}-{max(readings):.0f}"
     )
     return (
         f"`{env['command']}` — torch {env['torch']}, {env['threads']} threads, {env['device']}, "

@@ -6,8 +6,8 @@ For batches of 1, 8 and 32 real submaps voxelised at 0.01 it times the stem's ow
 (conv0: k5 stride 1, 1 -> 64; conv1: k2 stride 2, 64 -> 64) and the 64 -> 64 k3 and k5 stride-1
 convolutions on the stem's stride-2 voxels: kernel-map build, forward (map included, and with the
 map cached), forward + backward, peak memory, achieved GFLOP/s on the pairs computed against the
-fp32 GEMM peak measured in the same run (before and after the timings; the higher reading
-counts), and spconv's forward time (its kernel map included)
+fp32 GEMM peak measured in the same run (read before each batch size and after the last; the
+highest reading counts), and spconv's forward time (its kernel map included)
 in the same run. Results go to benchmarks/results/sparse_conv[_DEVICE].json.
 """
 
@@ -22,12 +22,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
     RESULTS,
+    PeakReadings,
     batch_of,
     environment,
-    gemm_peak_gflops,
     load_real_submaps,
     peak_memory_mib,
-    settle_peak,
     timeit,
     write_json,
 )
@@ -177,10 +176,10 @@ def main(argv=None) -> int:
     tune_allocator()
     clouds = load_real_submaps()
     batches = args.batches or ([1, 8] if args.quick else [1, 8, 32])
-    peak = gemm_peak_gflops(device)
-    print(f"fp32 GEMM peak: {peak:.1f} GFLOP/s on {device}")
+    peaks = PeakReadings(device)
     rows, memory_checks = [], []
     for bs in batches:
+        print(f"fp32 GEMM peak: {peaks.read():.1f} GFLOP/s on {device}")
         x, _ = collate(batch_of(clouds, bs), 0.01)
         x = x.to(device)
         with torch.no_grad():
@@ -190,7 +189,7 @@ def main(argv=None) -> int:
         if args.quick:
             reps = max(3, reps // 4)
         for name in LAYERS:
-            row, memory = bench_layer(name, x, x_s2, device, reps, peak)
+            row, memory = bench_layer(name, x, x_s2, device, reps, peaks.peak)
             memory_checks.append(memory)
             row["batch"] = bs
             rows.append(row)
@@ -202,19 +201,19 @@ def main(argv=None) -> int:
                 + f"  fwd+bwd {row['forward_backward_ms']:7.2f} ms "
                 f"= {row['forward_backward_pct_of_gemm_peak']:4.1f}% of peak"
             )
-    peaks = settle_peak(device, peak)
+    peaks.read()
     print(
-        f"fp32 GEMM peak after the timings: {peaks['gemm_peak_gflops_end']:.1f} GFLOP/s; "
-        f"percentages use the higher, {peaks['gemm_peak_gflops']:.1f}"
+        f"fp32 GEMM peak readings: {', '.join(f'{p:.1f}' for p in peaks.readings)} GFLOP/s; "
+        f"percentages use the highest, {peaks.peak:.1f}"
     )
     for row in rows:
-        set_pct(row, peaks["gemm_peak_gflops"])
+        set_pct(row, peaks.peak)
     if device.type == "cuda" or exact_rss_mode():
         for memory in memory_checks:
             memory()
     k5 = [r for r in rows if r["layer"] == "k5_s1" and r["batch"] == max(batches)]
     summary = {
-        **peaks,
+        **peaks.summary(),
         "max_ratio_forward_vs_spconv": max(
             (r["ratio_forward_vs_spconv"] for r in rows if "ratio_forward_vs_spconv" in r),
             default=None,
