@@ -97,3 +97,43 @@ def test_bad_features_and_stride():
         SparseConv3d(3, 4, 3)(x.replace(torch.zeros(1, 3, dtype=torch.float64)))
     with pytest.raises(ValueError, match="kernel_size"):
         SparseConv3d(3, 4, 0)
+
+
+def test_collate_equals_quantising_each_cloud():
+    g = torch.Generator().manual_seed(7)
+    clouds = [torch.rand(n, 3, generator=g) * 2 - 1 for n in (300, 1, 57, 1000)]
+    clouds[2] = clouds[2].double()  # mixed dtypes quantise the same
+    x, inverses = collate(clouds, 0.05)
+    offset = 0
+    for b, pts in enumerate(clouds):
+        coords, inv = quantize(pts, 0.05)
+        assert torch.equal(x.coords[x.batch_index == b, 1:], coords)
+        assert torch.equal(inverses[b], inv + offset)
+        assert bool((x.coords[inverses[b], 0] == b).all())
+        offset += len(coords)
+    assert x.batch_counts.sum() == offset == len(x)
+
+
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (torch.tensor([[0.0, float("inf"), 0.0]]), "cloud 2: .*NaN or infinite"),
+        (torch.tensor([[1e4, 0.0, 0.0]]), "cloud 2: .*hash range"),
+        (torch.zeros(3, 2), r"cloud 2: .*shape \(n, 3\)"),
+        (torch.zeros(0, 3), "cloud 2: .*empty"),
+    ],
+)
+def test_collate_names_the_bad_cloud_among_good_ones(bad, match):
+    good = torch.rand(20, 3)
+    with pytest.raises(ValueError, match=match):
+        collate([good, good, bad, good], 0.01)
+
+
+def test_collate_checks_features_and_cloud_count():
+    pts = torch.rand(4, 3)
+    with pytest.raises(ValueError, match="2 clouds but 1 feature tensors"):
+        collate([pts, pts], 0.01, feats=[torch.ones(4, 1)])
+    with pytest.raises(ValueError, match="cloud 1: 4 points but 3 feature rows"):
+        collate([pts, pts], 0.01, feats=[torch.ones(4, 1), torch.ones(3, 1)])
+    with pytest.raises(ValueError, match="at most 32768 clouds"):
+        collate([pts[:1]] * 32769, 0.01)
