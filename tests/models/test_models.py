@@ -253,3 +253,20 @@ def test_full_size_float32_exactness_on_real_submaps(real_clouds):
     alone = model.embed(clouds[1:2])
     together = model.embed([clouds[0], clouds[2], clouds[1]])
     torch.testing.assert_close(together[2:], alone, rtol=0, atol=1e-5)
+
+
+def test_split_clouds_of_key_ordered_rows_reuse_the_sorted_keys():
+    """After collate the rows are in key order: groups take their keys as a slice (no sort),
+    and equal the coordinate sets built and validated from scratch."""
+    from transloc3d.modules.segments import split_clouds
+    from transloc3d.sparse import SparseTensor, collate
+
+    g = torch.Generator().manual_seed(3)
+    clouds = [torch.rand(n, 3, generator=g) * 2 - 1 for n in (200, 30, 400, 90, 10)]
+    x, _ = collate(clouds, 0.05)
+    for group in split_clouds(x, max_voxels=300):
+        ref = SparseTensor(group.coords, group.feats, batch_size=group.batch_size)
+        assert torch.equal(group.cset.sorted_keys, ref.cset.sorted_keys)
+        assert torch.equal(group.cset.perm, ref.cset.perm)
+        assert group.batch_size == ref.batch_size
+        assert torch.equal(group.batch_counts, ref.batch_counts)

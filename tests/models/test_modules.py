@@ -231,3 +231,19 @@ def test_gem_matches_reference():
     gem = GeM(p=2.5).double()
     expected = [(r.clamp(min=1e-6) ** 2.5).mean(0) ** (1 / 2.5) for r in per_cloud(x)]
     torch.testing.assert_close(gem(x), torch.stack(expected))
+
+
+def test_gem_gradients_match_finite_differences():
+    x = random_sparse(11, channels=3)
+    gem = GeM(p=2.5).double()
+    feats = (x.feats.abs() + 0.1).requires_grad_(True)  # away from the clamp's kink
+    assert torch.autograd.gradcheck(lambda v: gem(x.replace(v)), (feats,))
+    gem(x.replace(feats)).sum().backward()
+    # d/dp by central differences of the module itself.
+    eps = 1e-6
+    with torch.no_grad():
+        gem.p.fill_(2.5 + eps)
+        hi = gem(x.replace(feats)).sum()
+        gem.p.fill_(2.5 - eps)
+        lo = gem(x.replace(feats)).sum()
+    torch.testing.assert_close(gem.p.grad, ((hi - lo) / (2 * eps)).view(1), rtol=1e-5, atol=1e-8)

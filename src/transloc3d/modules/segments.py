@@ -7,6 +7,7 @@ from collections.abc import Iterator
 import torch
 
 from transloc3d.sparse import SparseTensor
+from transloc3d.sparse.coords import AXIS_BITS, CoordinateSet
 
 _CACHE_KEY = "cloud_spans"
 
@@ -98,9 +99,19 @@ def split_clouds(x: SparseTensor, max_voxels: int) -> Iterator[SparseTensor]:
     coords, feats = x.coords, x.feats
     if order is not None:
         coords, feats = coords[order], feats[order]
+    cset = x.cset
+    # Rows in key order (as collate and downsampling leave them): a group's keys are a slice
+    # of the sorted keys, so its coordinate set needs no sort and no validation of its own.
+    keyed = order is None and bool((cset.perm[1:] > cset.perm[:-1]).all())
     groups = group_clouds([e - s for s, e in spans], max_voxels)
     for g in groups:
         s, e = spans[g[0]][0], spans[g[-1]][1]
         c = coords[s:e].clone()
         c[:, 0] -= g[0]
-        yield SparseTensor(c, feats[s:e], stride=x.stride, batch_size=len(g))
+        if not keyed:
+            yield SparseTensor(c, feats[s:e], stride=x.stride, batch_size=len(g))
+            continue
+        keys = cset.sorted_keys[s:e] - (g[0] << (3 * AXIS_BITS))
+        rows = torch.arange(e - s, device=keys.device)
+        group = CoordinateSet(c, x.stride, len(g), _keys_sorted=(keys, rows), _validate=False)
+        yield SparseTensor(group, feats[s:e])
