@@ -140,3 +140,64 @@ def test_coarse_key_mask_needs_a_power_of_two():
     for bad in (0, 3, 6, 1 << 16):
         with pytest.raises(ValueError, match="power of two"):
             coords.coarse_key_mask(bad)
+
+
+def _fresh_set(seed: int, stride: int = 1):
+    return random_batch(seed=seed, stride=stride).cset
+
+
+@pytest.mark.parametrize(
+    "wide,narrow",
+    [((5, 1), (3, 1)), ((5, 1), (3, 2)), ((7, 1), (5, 1)), ((7, 1), (3, 3)), ((5, 2), (3, 4))],
+)
+@pytest.mark.parametrize("stride", [1, 2])
+def test_narrower_kernels_take_their_maps_from_a_wider_one(wide, narrow, stride):
+    """With a wider map cached, a narrower kernel's map is its subset of offsets: the same
+    groups, weight rows and pairs, in the same order, as a map looked up from scratch."""
+    direct = km.submanifold_map(_fresh_set(40, stride), *narrow)
+    cset = _fresh_set(40, stride)
+    km.submanifold_map(cset, *wide)
+    assert km._cached_wider_map(cset, *narrow)[1:] == wide
+    derived = km.submanifold_map(cset, *narrow)
+    assert derived.couples and derived.identity == direct.identity
+    assert [g[0] for g in derived.pairs] == [g[0] for g in direct.pairs]
+    for (_, i, o), (_, i2, o2) in zip(derived.pairs, direct.pairs, strict=True):
+        assert torch.equal(i, i2) and torch.equal(o, o2)
+    k, d = narrow
+    search = km.build_search(cset, cset, k, d, d * stride)
+    assert _pairs(derived) == {p for p in _pairs(search) if p[0] != derived.identity}
+
+
+def test_only_maps_that_hold_every_offset_are_reused():
+    cset = _fresh_set(41)
+    km.submanifold_map(cset, 5, 1)
+    km.submanifold_map(cset, 3, 2)
+    assert km._cached_wider_map(cset, 3, 3) is None  # reach 3 > 2
+    assert km._cached_wider_map(cset, 5, 1) is None  # the same kernel: not a wider one
+    assert km._cached_wider_map(cset, 3, 1)[1:] == (5, 1)  # (3, 2) lacks the odd offsets
+    cset = _fresh_set(42)
+    km.submanifold_map(cset, 3, 2)
+    assert km._cached_wider_map(cset, 3, 1) is None
+
+
+def test_isolated_voxels_derive_an_empty_map():
+    cset = SparseTensor(torch.tensor([[0, 0, 0, 0], [0, 9, 9, 9]]), torch.ones(2, 1)).cset
+    km.submanifold_map(cset, 5, 1)
+    kmap = km.submanifold_map(cset, 3, 1)
+    assert kmap.pairs == [] and kmap.identity == 13
+
+
+def test_prepare_kernel_maps_builds_the_widest_first():
+    x = random_batch(seed=43).to(torch.float32)
+    x = x.replace(torch.randn(len(x), 8))
+    convs = torch.nn.Sequential(
+        SparseConv3d(8, 8, 1), SparseConv3d(8, 8, 3), SparseConv3d(8, 8, 5), SparseConv3d(8, 8, 3)
+    )
+    from transloc3d.sparse import prepare_kernel_maps
+
+    prepare_kernel_maps(x, convs)
+    keys = [k for k in x.cset.cache if k[0] == "kmap"]
+    assert keys[:2] == [("kmap", 5, 1, 1), ("kmap", 3, 1, 1)]
+    # The 3^3 map, taken from the 5^3 one, equals a fresh look-up.
+    direct = km.submanifold_map(random_batch(seed=43).cset, 3, 1)
+    assert _pairs(km.submanifold_map(x.cset, 3, 1)) == _pairs(direct)

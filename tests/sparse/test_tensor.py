@@ -66,3 +66,47 @@ def test_gradients_match_finite_differences():
                 lambda f, w, b, m=m, how=method: sparse_conv(f, w, m, how, bias=b),
                 (feats, weight, bias),
             )
+
+
+def _ordered(x: SparseTensor) -> SparseTensor:
+    """The same clouds with every cloud's rows contiguous and in batch order."""
+    order = torch.argsort(x.batch_index, stable=True)
+    return SparseTensor(x.coords[order], x.feats[order], stride=x.stride)
+
+
+def test_cloud_starts_only_for_contiguous_clouds():
+    shuffled = random_batch(seed=5)
+    assert shuffled.cloud_starts() is None
+    x = _ordered(shuffled)
+    counts = x.batch_counts
+    assert torch.equal(x.cloud_starts(), torch.cumsum(counts, 0) - counts)
+
+
+def test_segment_sums_of_ordered_rows_match_per_cloud_loops():
+    """Contiguous clouds take the one-bag-per-cloud path; sums, means and their gradients
+    equal the per-cloud loops (and the shuffled batch's index_add_ path)."""
+    shuffled = random_batch(seed=6)
+    x = _ordered(shuffled)
+    torch.testing.assert_close(x.segment_sum(), _per_cloud(x, lambda f: f.sum(0)))
+    torch.testing.assert_close(x.segment_mean(), _per_cloud(x, lambda f: f.mean(0)))
+    torch.testing.assert_close(x.segment_sum(), shuffled.segment_sum())
+    three_d = x.feats.view(len(x), 3, 1).expand(-1, 3, 2)  # not 2-D: the index_add_ path
+    torch.testing.assert_close(
+        x.segment_sum(three_d), _per_cloud(x, lambda f: f.sum(0))[..., None].expand(-1, 3, 2)
+    )
+    f = x.feats.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: x.segment_sum(v), (f,))
+
+
+def test_scale_clouds_matches_the_broadcast_product():
+    shuffled = random_batch(seed=7)
+    x = _ordered(shuffled)
+    per_cloud = torch.rand(x.batch_size, x.num_channels, dtype=x.dtype)
+    for t in (x, shuffled):
+        expected = t.feats * per_cloud[t.batch_index]
+        with torch.no_grad():
+            torch.testing.assert_close(t.scale_clouds(per_cloud), expected, rtol=0, atol=0)
+        torch.testing.assert_close(t.scale_clouds(per_cloud), expected, rtol=0, atol=0)
+    f = x.feats.clone().requires_grad_(True)
+    w = per_cloud.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: x.replace(a).scale_clouds(b), (f, w))

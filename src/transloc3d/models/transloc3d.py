@@ -56,7 +56,10 @@ class TransLoc3D(PlaceRecognitionNet):
         x = self.stem(x)
         weights = None
         if self.arf is not None:
-            x, weights = self.arf(x, return_weights=True)
+            if return_aux:
+                x, weights = self.arf(x, return_weights=True)
+            else:
+                x = self.arf(x)
         local = self.transformer(x)
         desc = self.pooling(local)
         if return_aux:

@@ -6,7 +6,14 @@ import torch
 from torch import nn
 
 from transloc3d.modules.eca import ECA
-from transloc3d.sparse import BatchNorm, ReLU, SparseConv3d, SparseSequential, SparseTensor
+from transloc3d.sparse import (
+    BatchNorm,
+    ReLU,
+    SparseConv3d,
+    SparseSequential,
+    SparseTensor,
+    prepare_kernel_maps,
+)
 
 #: Kernel sizes of the stacked convolutions of each branch, in order (receptive fields 1, 3, 5,
 #: 7, 9 and 11 voxels). The first five are the paper's; the sixth (for the 6-branch ablation)
@@ -86,6 +93,7 @@ class AdaptiveReceptiveField(nn.Module):
 
     def branch_outputs(self, x: SparseTensor) -> list[SparseTensor]:
         """The (ECA-weighted) output of every branch."""
+        prepare_kernel_maps(x, self.branches)
         outs = [branch(x) for branch in self.branches]
         if self.eca is not None:
             outs = [eca(o) for eca, o in zip(self.eca, outs, strict=True)]
@@ -113,7 +121,8 @@ class AdaptiveReceptiveField(nn.Module):
         # softmax(l) . x == (sum_i e_i x_i) / sum_i e_i with e = exp(l - max l): the weighted sum
         # accumulates branch by branch and divides once, instead of a softmax over a strided
         # axis, a stack of the branch outputs and a product as large as both (3x faster on CPU).
-        e = (logits - logits.detach().amax(1, keepdim=True)).exp_()
+        # In place: the logits serve nothing else (15 % of the fusion's time at 4 submaps).
+        e = logits.sub_(logits.detach().amax(1, keepdim=True)).exp_()
         total = e.sum(1)
         acc = e[:, 0] * outs[0].feats
         for i in range(1, self.num_branches):

@@ -16,6 +16,7 @@ from transloc3d.sparse.nn import (
     SparseSequential,
     conv_bn_relu,
     conv_norm,
+    prepare_kernel_maps,
 )
 from transloc3d.sparse.quantize import collate, quantize
 from transloc3d.sparse.tensor import SparseTensor
@@ -35,6 +36,7 @@ __all__ = [
     "conv_bn_relu",
     "conv_norm",
     "kernel_offsets",
+    "prepare_kernel_maps",
     "quantize",
     "sparse_conv",
 ]

@@ -553,6 +553,8 @@ def submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ker
         if kernel_size == 1:
             # A 1^3 kernel is one GEMM on the voxels: no look-up at all.
             kmap = KernelMap([], len(cset), len(cset), identity=0)
+        elif kernel_size % 2 == 1 and (wider := _cached_wider_map(cset, kernel_size, dilation)):
+            kmap = _inner_map(*wider, kernel_size, dilation)
         elif kernel_size % 2 == 1:
             kv = kernel_size**3
             half = _map(cset, cset, kernel_size, dilation, list(range(kv // 2)))
@@ -570,6 +572,52 @@ def submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ker
             kmap = _map(cset, cset, kernel_size, dilation)
         cset.cache[key] = kmap
     return cset.cache[key]
+
+
+def _cached_wider_map(cset: CoordinateSet, kernel_size: int, dilation: int):
+    """(map, kernel size, dilation) of a cached stride-1 odd-kernel map on ``cset`` whose offsets
+    include every offset of ``kernel_size`` at ``dilation`` (the smallest such), or None."""
+    reach = (kernel_size - 1) // 2 * dilation
+    best = None
+    for key, kmap in cset.cache.items():
+        if len(key) != 4 or key[0] != "kmap" or key[2] != 1:
+            continue
+        k, d = key[1], key[3]
+        if k % 2 and k > 1 and dilation % d == 0 and (k - 1) // 2 * d >= reach:
+            if (k, d) != (kernel_size, dilation) and (best is None or k < best[1]):
+                best = (kmap, k, d)
+    return best
+
+
+def _inner_map(
+    wide: KernelMap, wide_kernel: int, wide_dilation: int, kernel_size: int, dilation: int
+) -> KernelMap:
+    """The map of a smaller kernel taken from a wider one on the same voxels: its offsets are
+    a subset of the wider kernel's, with the same pairs in the same order (lexicographic order
+    puts an offset before the centre in both kernels alike, so couples stay couples). Building
+    the ARF's 3^3 map from its 5^3 map this way skips every look-up."""
+    offsets = kernel_offsets(wide_kernel).tolist()
+    half, step = (kernel_size - 1) // 2, dilation // wide_dilation
+    rows_in, rows_out, starts = wide._flat
+    weights, sizes, spans = [], [], []
+    for g in range(0, len(wide.pairs), 2):
+        o = offsets[wide.pairs[g][0]]
+        if any(c % step or abs(c // step) > half for c in o):
+            continue
+        w = sum((c // step + half) * kernel_size ** (2 - a) for a, c in enumerate(o))
+        weights += [w, kernel_size**3 - 1 - w]
+        sizes += [starts[g + 1] - starts[g], starts[g + 2] - starts[g + 1]]
+        spans.append((starts[g], starts[g + 2]))
+    return KernelMap.from_flat(
+        weights,
+        torch.cat([rows_in[:0], *(rows_in[a:b] for a, b in spans)]),
+        torch.cat([rows_out[:0], *(rows_out[a:b] for a, b in spans)]),
+        sizes,
+        wide.n_in,
+        wide.n_out,
+        kernel_size**3 // 2,
+        couples=True,
+    )
 
 
 def strided_map(

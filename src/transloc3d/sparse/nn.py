@@ -236,6 +236,20 @@ class SparseSequential(nn.Sequential):
         return x
 
 
+def prepare_kernel_maps(x: SparseTensor, modules: nn.Module) -> None:
+    """Build the kernel maps of the stride-1 convolutions in ``modules`` that run on ``x``'s
+    voxels, widest reach first: a narrower kernel then takes its map from a wider one (its
+    offsets are a subset) instead of looking its pairs up. For parallel branches of mixed
+    kernels on one set, as in TransLoc3D's ARF (its 3^3 map comes from its 5^3 map)."""
+    convs = [
+        m
+        for m in modules.modules()
+        if type(m) is SparseConv3d and m.stride == 1 and m.kernel_size > 1
+    ]
+    for conv in sorted(convs, key=lambda c: (c.kernel_size - 1) // 2 * c.dilation, reverse=True):
+        conv.kernel_map(x)
+
+
 def conv_bn_relu(
     in_channels: int,
     out_channels: int,

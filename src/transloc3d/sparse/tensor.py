@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from transloc3d.sparse.coords import CoordinateSet
+
+#: Up to this many clouds, per-cloud scaling without autograd runs one product per cloud's rows
+#: instead of building the (N, C) tensor of every row's factors.
+_SPAN_SCALE_MAX_CLOUDS = 16
 
 
 class SparseTensor:
@@ -93,11 +98,40 @@ class SparseTensor:
         return SparseTensor(self.cset, self.feats.to(*args, **kwargs))
 
     # -- per-cloud segment operations --------------------------------------------------------
+    def cloud_starts(self) -> torch.Tensor | None:
+        """(B,) first row of every cloud when each cloud's rows are contiguous and in batch
+        order (as :func:`~transloc3d.sparse.collate` and downsampling leave them), else
+        ``None``. Cached on the coordinate set."""
+        cache = self.cset.cache
+        if "cloud_starts" not in cache:
+            b, counts = self.batch_index, self.batch_counts
+            ordered = b.numel() < 2 or not bool((b[1:] < b[:-1]).any())
+            cache["cloud_starts"] = torch.cumsum(counts, 0) - counts if ordered else None
+        return cache["cloud_starts"]
+
     def segment_sum(self, values: torch.Tensor | None = None) -> torch.Tensor:
         """(B, C) sum over each cloud's voxels of ``values`` (default: the features)."""
         v = self.feats if values is None else values
+        starts = self.cloud_starts() if v.dim() == 2 else None
+        if starts is not None:
+            # One bag per cloud: each thread sums whole clouds, where index_add_ runs serially
+            # over the rows (2x faster for 4 submaps at 64 channels).
+            rows = torch.arange(v.shape[0], device=v.device)
+            return F.embedding_bag(rows, v, starts, mode="sum")
         out = v.new_zeros((self.batch_size, *v.shape[1:]))
         return out.index_add_(0, self.batch_index, v)
+
+    def scale_clouds(self, per_cloud: torch.Tensor) -> torch.Tensor:
+        """(N, C) features times their cloud's row of the (B, C) ``per_cloud``."""
+        starts = self.cloud_starts()
+        grad = torch.is_grad_enabled() and (self.feats.requires_grad or per_cloud.requires_grad)
+        if grad or starts is None or self.batch_size > _SPAN_SCALE_MAX_CLOUDS:
+            return self.feats * self.broadcast(per_cloud)
+        out = torch.empty_like(self.feats)
+        ends = (starts + self.batch_counts).tolist()
+        for b, (s, e) in enumerate(zip(starts.tolist(), ends, strict=True)):
+            torch.mul(self.feats[s:e], per_cloud[b], out=out[s:e])
+        return out
 
     def segment_mean(self, values: torch.Tensor | None = None) -> torch.Tensor:
         """(B, C) mean over each cloud's voxels."""
