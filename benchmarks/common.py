@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -91,6 +92,17 @@ def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | N
     if before is None or peak is None:
         return None
     return max(peak - before, 0) / 1024
+
+
+def memory_in_child(script: str, *args: object) -> dict:
+    """Run ``python script --memory-row *args`` and return the JSON object its last line
+    prints. Peak memory on CPUs is measured in a fresh process: after the timings the heap of
+    the timed process has grown (freed blocks stay mapped), and its resident-set figures then
+    overstated peaks several-fold (TransLoc3D inference at batch 16: +534 MiB in-process,
+    80-113 MiB fresh)."""
+    cmd = [sys.executable, script, "--memory-row", *map(str, args)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def gemm_peak_gflops(device: torch.device, n: int = 4096, reps: int = 5) -> float:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from common import (  # noqa: E402
     batch_of,
     environment,
     load_real_submaps,
+    memory_in_child,
     peak_memory_mib,
     time_reps,
     timeit,
@@ -133,15 +133,11 @@ def memory_row(name: str, kind: str, batch: int, device: torch.device) -> float 
 
 
 def memory_in_fresh_process(name: str, kind: str, batch: int, device: torch.device):
-    """:func:`memory_row` in a new Python process on CPUs: after the timings the heap of this
-    one has grown (freed blocks stay mapped), and the resident-set figures then overstated
-    inference peaks about sixfold (TransLoc3D at batch 16: +534 MiB here, 80-113 fresh). On
-    CUDA the allocator's own peak statistics are exact in-process."""
+    """:func:`memory_row` in a new Python process on CPUs (common.memory_in_child); on CUDA the
+    allocator's own peak statistics are exact in-process."""
     if device.type == "cuda":
         return memory_row(name, kind, batch, device)
-    cmd = [sys.executable, __file__, "--memory-row", name, kind, str(batch)]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    return json.loads(out.strip().splitlines()[-1])["peak_mem_mib"]
+    return memory_in_child(__file__, name, kind, batch)["peak_mem_mib"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,15 +5,17 @@
 For batches of 1, 8 and 32 real submaps voxelised at 0.01 it times the stem's own convolutions
 (conv0: k5 stride 1, 1 -> 64; conv1: k2 stride 2, 64 -> 64) and the 64 -> 64 k3 and k5 stride-1
 convolutions on the stem's stride-2 voxels: kernel-map build, forward (map included, and with the
-map cached), forward + backward, peak memory, achieved GFLOP/s on the pairs computed against the
-fp32 GEMM peak measured in the same run (read before each batch size and after the last; the
-highest reading counts), and spconv's forward time (its kernel map included)
-in the same run. Results go to benchmarks/results/sparse_conv[_DEVICE].json.
+map cached), forward + backward, peak memory (on CPUs each row in a fresh process, after one
+warm-up call), achieved GFLOP/s on the pairs computed against the fp32 GEMM peak measured in the
+same run (read before each batch size and after the last; the highest reading counts), and
+spconv's forward time (its kernel map included) in the same run. Results go to
+benchmarks/results/sparse_conv[_DEVICE].json.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from common import (  # noqa: E402
     batch_of,
     environment,
     load_real_submaps,
+    memory_in_child,
     peak_memory_mib,
     timeit,
     write_json,
@@ -75,12 +78,16 @@ def set_pct(row: dict, peak: float) -> None:
     row["forward_backward_pct_of_gemm_peak"] = 100 * row["forward_backward_gflops"] / peak
 
 
-def bench_layer(name, x_stem, x_s2, device, reps, peak):
+def layer_case(name, x_stem, x_s2, device):
+    """The layer ``name`` on its input (random features from a fixed seed) and the calls that
+    the row times: map build, forward with the map built inside, forward on the cached map,
+    forward + backward (cached map). Returns (row stub, input, layer, calls, FLOPs fwd, bwd)."""
     k, s, cin, on_s2 = LAYERS[name]
     x = x_s2 if on_s2 else x_stem
     g = torch.Generator(device="cpu").manual_seed(0)
     feats = torch.randn(len(x), cin, generator=g).to(device) if cin > 1 else x.feats
     x = x.replace(feats)
+    torch.manual_seed(0)
     conv = SparseConv3d(cin, C, k, stride=s).to(device)
     row: dict = {"layer": name, "kernel": k, "stride": s, "in_channels": cin, "out_channels": C}
     row["voxels_in"] = len(x)
@@ -114,11 +121,46 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
         (out.feats * probe).sum().backward()
         conv.weight.grad = None
 
-    t_map = timeit(build, device, reps)
-    t_fwd = timeit(fwd_with_map, device, reps)
+    calls = {"build": build, "fwd": fwd_with_map, "fwd_cached": fwd_cached, "fwd_bwd": fwd_bwd}
+    return row, x, conv, calls, flops_fwd, flops_bwd
+
+
+def layer_memory(calls: dict, device: torch.device) -> dict:
+    """Peak memory (MiB) that one forward (map included) and one forward + backward add."""
+    return {
+        "peak_mem_forward_mib": peak_memory_mib(calls["fwd"], device),
+        "peak_mem_forward_backward_mib": peak_memory_mib(calls["fwd_bwd"], device),
+    }
+
+
+def inputs(batch: int, device: torch.device):
+    """The stem's input (the submaps voxelised at 0.01) and its stride-2 voxels."""
+    x, _ = collate(batch_of(load_real_submaps(), batch), 0.01)
+    x = x.to(device)
+    with torch.no_grad():
+        stem = SparseConv3d(1, C, 2, stride=2).to(device)
+        x_s2 = stem(x.replace(torch.ones(len(x), 1, device=device)))
+    return x, x_s2
+
+
+def memory_row(name: str, batch: int) -> dict:
+    """:func:`layer_memory` of one row, in this (fresh) process, after one warm-up call of each
+    timed call."""
+    device = torch.device("cpu")
+    _, _, _, calls, _, _ = layer_case(name, *inputs(batch, device), device)
+    calls["fwd"]()
+    calls["fwd_bwd"]()
+    return layer_memory(calls, device)
+
+
+def bench_layer(name, x_stem, x_s2, device, reps, peak):
+    row, x, conv, calls, flops_fwd, flops_bwd = layer_case(name, x_stem, x_s2, device)
+    k, s, cin, _ = LAYERS[name]
+    t_map = timeit(calls["build"], device, reps)
+    t_fwd = timeit(calls["fwd"], device, reps)
     conv.kernel_map(x)
-    t_fwd_c = timeit(fwd_cached, device, reps)
-    t_fb = timeit(fwd_bwd, device, reps)
+    t_fwd_c = timeit(calls["fwd_cached"], device, reps)
+    t_fb = timeit(calls["fwd_bwd"], device, reps)
     row.update(
         map_ms=t_map * 1e3,
         forward_ms=t_fwd * 1e3,
@@ -129,11 +171,6 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
         forward_gflops_map_included=flops_fwd / t_fwd / 1e9,
     )
     set_pct(row, peak)
-
-    def memory():
-        # Run after every timing of the run: see common.exact_rss_mode.
-        row["peak_mem_forward_mib"] = peak_memory_mib(fwd_with_map, device)
-        row["peak_mem_forward_backward_mib"] = peak_memory_mib(fwd_bwd, device)
 
     if spconv is not None:
         unit = 2 * x.stride * s
@@ -161,7 +198,7 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
             finally:
                 torch.set_num_threads(threads)
             row["ratio_forward_vs_spconv_1thread"] = t_fwd * 1e3 / row["spconv_forward_1thread_ms"]
-    return row, memory
+    return row, calls
 
 
 def main(argv=None) -> int:
@@ -170,27 +207,29 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--batches", type=int, nargs="*", default=None)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--memory-row", nargs=2, metavar=("LAYER", "BATCH"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.memory_row:
+        # A child of the run (common.memory_in_child): RSS tracks live memory from the start.
+        exact_rss_mode()
+        print(json.dumps(memory_row(args.memory_row[0], int(args.memory_row[1]))))
+        return 0
     device = torch.device(args.device)
     # Both engines (and every model) are timed under the same allocator settings.
     tune_allocator()
-    clouds = load_real_submaps()
     batches = args.batches or ([1, 8] if args.quick else [1, 8, 32])
     peaks = PeakReadings(device)
     rows, memory_checks = [], []
     for bs in batches:
         print(f"fp32 GEMM peak: {peaks.read():.1f} GFLOP/s on {device}")
-        x, _ = collate(batch_of(clouds, bs), 0.01)
-        x = x.to(device)
-        with torch.no_grad():
-            stem = SparseConv3d(1, C, 2, stride=2).to(device)
-            x_s2 = stem(x.replace(torch.ones(len(x), 1, device=device)))
+        x, x_s2 = inputs(bs, device)
         reps = {1: 20, 8: 10}.get(bs, 5)
         if args.quick:
             reps = max(3, reps // 4)
         for name in LAYERS:
-            row, memory = bench_layer(name, x, x_s2, device, reps, peaks.peak)
-            memory_checks.append(memory)
+            row, calls = bench_layer(name, x, x_s2, device, reps, peaks.peak)
+            # On CUDA the allocator's peak statistics are exact in-process (after all timings).
+            memory_checks.append((row, calls if device.type == "cuda" else None))
             row["batch"] = bs
             rows.append(row)
             ratio = row.get("ratio_forward_vs_spconv")
@@ -208,9 +247,11 @@ def main(argv=None) -> int:
     )
     for row in rows:
         set_pct(row, peaks.peak)
-    if device.type == "cuda" or exact_rss_mode():
-        for memory in memory_checks:
-            memory()
+    for row, calls in memory_checks:
+        if calls is not None:
+            row.update(layer_memory(calls, device))
+        else:
+            row.update(memory_in_child(__file__, row["layer"], row["batch"]))
     k5 = [r for r in rows if r["layer"] == "k5_s1" and r["batch"] == max(batches)]
     summary = {
         **peaks.summary(),
