@@ -196,19 +196,29 @@ def test_weight_gradient_without_input_gradient(k, s):
 
 @pytest.mark.parametrize("grads", ["both", "weight", "input"])
 @pytest.mark.parametrize("k,s", [(3, 1), (5, 1), (3, 2), (2, 2)])
-def test_small_product_buffers_match_dense(monkeypatch, k, s, grads):
-    """Many segment-sum runs (a product buffer of 8 rows): every run boundary, with and
-    without couples (stride-1 maps have them, strided maps do not), still sums to the dense
-    conv, forward and backward (both gradients, the weight's alone, the input's alone through
-    the transposed map)."""
+@pytest.mark.parametrize("small", ["buffer", "pieces", "both"])
+def test_small_product_buffers_and_pieces_match_dense(monkeypatch, k, s, grads, small):
+    """Many segment-sum runs (a product buffer of 8 rows) and groups split into pieces of 2-3
+    rows (per matrix): every run and piece boundary, with and without couples (stride-1 maps
+    have them, strided maps do not), still sums to the dense conv, forward and backward (both
+    gradients, the weight's alone, the input's alone through the transposed map)."""
     from transloc3d.sparse import functional
 
-    monkeypatch.setattr(functional, "PRODUCT_BUFFER_BYTES", 8 * 4 * 4)
+    if small != "pieces":
+        monkeypatch.setattr(functional, "PRODUCT_BUFFER_BYTES", 8 * 4 * 4)
+    if small != "buffer":
+        monkeypatch.setattr(functional, "PIECE_BYTES", 2 * 4 * 8)
     x = random_batch(seed=17 + k + s, channels=4)
     conv = SparseConv3d(4, 4, k, stride=s).double()
     out_set, kmap = (x.cset, km.submanifold_map(x.cset, k, 1)) if s == 1 else conv.kernel_map(x)
     assert kmap.couples == (s == 1)
-    assert len(kmap.segment_chunks(2, functional._chunk_pairs(4))) > 3
+    piece = functional._piece_rows(x.feats, 4)
+    runs = kmap.schedule(2, functional._chunk_pairs(4), piece)
+    assert piece == (2 if small != "buffer" else 1 << 14)
+    if small != "pieces":
+        assert len(runs) > 3
+    if small != "buffer":  # some group is split into pieces
+        assert any(not step[4] for run in runs for step in run.steps)
     need_x, need_w = grads != "weight", grads != "input"
     feats = x.feats.clone().requires_grad_(need_x)
     weight = conv.weight.detach().clone().requires_grad_(need_w)
@@ -230,8 +240,12 @@ def test_submanifold_maps_pair_each_offset_with_its_mirror():
         for (wa, ia, oa), (wb, ib, ob) in zip(kmap.pairs[::2], kmap.pairs[1::2], strict=True):
             assert wb == kv - 1 - wa
             assert torch.equal(ia, ob) and torch.equal(oa, ib)
-        for a, b, _, _ in kmap.segment_chunks(1, 7):
-            assert a % 2 == 0 and b % 2 == 0  # a run never splits a couple
+        for run in kmap.schedule(1, 7, 2):  # runs and pieces of a few rows
+            for _, m, a, r, _, _, _ in run.steps:
+                assert m == 2  # a step never splits a couple: both matrices, as many rows
+                first, second = slice(a, a + r), slice(a + r, a + 2 * r)
+                assert torch.equal(run.rows_in[first], run.rows_out[second])
+                assert torch.equal(run.rows_out[first], run.rows_in[second])
         assert kmap.transposed().couples
     i = torch.arange(3)
     with pytest.raises(ValueError, match="couples"):

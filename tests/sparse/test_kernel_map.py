@@ -37,11 +37,17 @@ def test_flat_maps_keep_groups_and_couples_as_views():
     for (_, i, o), a in zip(kmap.pairs, starts, strict=False):
         assert _storage(i) == _storage(rows_in) and _storage(o) == _storage(rows_out)
         assert torch.equal(i, rows_in[a : a + i.numel()])
-    for c, (ri, ro) in enumerate(zip(kmap.couple_rows(1), kmap.couple_rows(2), strict=True)):
+    # Groups that fit one piece: the schedule's rows are views of the flat rows, a couple's
+    # two groups side by side.
+    (run,) = kmap.schedule(2, 1 << 20, 1 << 20)
+    assert _storage(run.rows_in) == _storage(rows_in)
+    assert _storage(run.rows_out) == _storage(rows_out)
+    for c, (_, m, a, r, first, ri, ro) in enumerate(run.steps):
         (_, ia, oa), (_, ib, ob) = kmap.pairs[2 * c], kmap.pairs[2 * c + 1]
+        assert m == 2 and first and r == ia.numel()
         assert torch.equal(ri, torch.cat([ia, ib])) and torch.equal(ro, torch.cat([oa, ob]))
-        assert _storage(ri) == _storage(rows_in)
-    # The same groups as copies (no flat layout) give the same segment-sum plans.
+        assert torch.equal(ri, run.rows_in[a : a + 2 * r]) and _storage(ri) == _storage(rows_in)
+    # The same groups as copies (no flat layout) give the same schedules.
     copies = km.KernelMap(
         [(w, i.clone(), o.clone()) for w, i, o in kmap.pairs],
         kmap.n_in,
@@ -51,12 +57,13 @@ def test_flat_maps_keep_groups_and_couples_as_views():
     )
     assert copies._flat is None
     for side in (1, 2):
-        for limit in (5, 64, 1 << 19):
+        for limit, piece in ((5, 2), (64, 3), (1 << 19, 1 << 19)):
             for got, ref in zip(
-                kmap.segment_chunks(side, limit), copies.segment_chunks(side, limit), strict=True
+                kmap.schedule(side, limit, piece), copies.schedule(side, limit, piece), strict=True
             ):
-                assert got[:2] == ref[:2]
-                assert torch.equal(got[2], ref[2]) and torch.equal(got[3], ref[3])
+                assert [t[:5] for t in got.steps] == [t[:5] for t in ref.steps]
+                for name in ("rows_in", "rows_out", "order", "offsets"):
+                    assert torch.equal(getattr(got, name), getattr(ref, name))
     t = kmap.transposed()
     assert t._flat is not None and t.couples
     for (wt, it, ot), (w, i, o) in zip(t.pairs, kmap.pairs, strict=True):

@@ -3,10 +3,10 @@
 Two ways to evaluate ``out[o] = sum over pairs (i, o, k) of x[i] @ W[k]``, chosen per call by a
 cost estimate:
 
-* pairs: per kernel offset, one gather (``index_select``) into a reused buffer and one GEMM into
-  a product buffer; then one segment sum (``embedding_bag``) per run of offsets sums every output
-  row's products (:meth:`KernelMap.segment_chunks`). Cost grows with the number of pairs; the
-  default for wide features.
+* pairs: per kernel offset (or L2-sized piece of one), one gather (``index_select``) into a
+  reused buffer and one GEMM into a product buffer; then one segment sum (``embedding_bag``) per
+  run of steps sums every output row's products (:meth:`KernelMap.schedule`). Cost grows with
+  the number of pairs; the default for wide features.
 * columns: an im2col matrix (n_out, kernel_volume * C_in) gathered through a
   :class:`NeighborTable`, then one GEMM.
   Cost grows with n_out * kernel_volume; wins when C_in is small (the first convolution, 1 -> 64,
@@ -14,7 +14,8 @@ cost estimate:
 
 The identity offset of a stride-1 odd kernel is one dense GEMM accumulated into the output. The
 backward pass reuses the same map: the input gradient is the same kind of sum over the input
-rows, the weight gradient one GEMM per offset on the gathered rows.
+rows, the weight gradient one GEMM per offset (accumulated over its pieces) on the gathered
+rows.
 """
 
 from __future__ import annotations
@@ -42,9 +43,17 @@ def use_columns(kmap: KernelMap, c_in: int, c_out: int, kernel_volume: int) -> b
 #: to add), smaller ones bound the memory a convolution takes on top of its input and output.
 PRODUCT_BUFFER_BYTES = 1 << 27
 
+#: Bytes of the rows one GEMM step gathers (or produces) per matrix: about a quarter of a core's
+#: L2 cache on the benchmark CPU, so a step's gathered rows and products stay in it.
+PIECE_BYTES = 1 << 19
+
 
 def _chunk_pairs(channels: int) -> int:
     return max(1, PRODUCT_BUFFER_BYTES // (4 * channels))
+
+
+def _piece_rows(x: torch.Tensor, *channels: int) -> int:
+    return max(1, PIECE_BYTES // (x.element_size() * max(channels)))
 
 
 def _segment_sum(products: torch.Tensor, order: torch.Tensor, offsets: torch.Tensor):
@@ -52,21 +61,9 @@ def _segment_sum(products: torch.Tensor, order: torch.Tensor, offsets: torch.Ten
     return F.embedding_bag(order, products, offsets, mode="sum")
 
 
-def _steps(kmap: KernelMap, a: int, b: int):
-    """One (key, input rows, output rows, matrices) per GEMM over groups a..b: a group (key:
-    its weight row; 1 matrix) or, in a map of couples, a couple (key: its index; 2 matrices,
-    their rows concatenated)."""
-    if kmap.couples:
-        rows_in, rows_out = kmap.couple_rows(1), kmap.couple_rows(2)
-        for c in range(a // 2, b // 2):
-            yield c, rows_in[c], rows_out[c], 2
-    else:
-        for w, rows_in, rows_out in kmap.pairs[a:b]:
-            yield w, rows_in, rows_out, 1
-
-
 def _step_weights(weight: torch.Tensor, kmap: KernelMap, transpose: bool) -> torch.Tensor:
-    """The weights ``_steps`` keys index: (kv, C_in, C_out), or (couples, 2, C_in, C_out)."""
+    """The weights the schedule's step keys index: (kv, C_in, C_out), or (couples, 2, C_in,
+    C_out)."""
     if kmap.couples:
         weight = weight.index_select(0, kmap.weight_rows).view(-1, 2, *weight.shape[1:])
     return weight.transpose(-1, -2) if transpose else weight
@@ -81,13 +78,25 @@ def _gemm(a: torch.Tensor, w: torch.Tensor, out: torch.Tensor, m: int) -> None:
         torch.bmm(a.view(2, n, a.shape[1]), w, out=out.view(2, n, out.shape[1]))
 
 
-def _gemm_tn(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, m: int) -> None:
-    """``out = a^T @ b`` per matrix (m = 1: one; m = 2: a couple's two)."""
+def _gemm_tn(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, m: int, add: bool) -> None:
+    """``out = a^T @ b`` (``out += a^T @ b`` when ``add``) per matrix (m = 1: one; m = 2: a
+    couple's two)."""
     if m == 1:
-        torch.mm(a.t(), b, out=out)
+        if add:
+            out.addmm_(a.t(), b)
+        else:
+            torch.mm(a.t(), b, out=out)
+        return
+    n = a.shape[0] // 2
+    at, bv = a.view(2, n, a.shape[1]).transpose(1, 2), b.view(2, n, b.shape[1])
+    if add:
+        out.baddbmm_(at, bv)
     else:
-        n = a.shape[0] // 2
-        torch.bmm(a.view(2, n, a.shape[1]).transpose(1, 2), b.view(2, n, b.shape[1]), out=out)
+        torch.bmm(at, bv, out=out)
+
+
+def _step_rows(runs) -> int:
+    return max((step[1] * step[3] for run in runs for step in run.steps), default=0)
 
 
 def _pairs_conv(
@@ -108,17 +117,15 @@ def _pairs_conv(
         return x.new_zeros(n_out, c_out) if bias is None else bias.expand(n_out, c_out).clone()
     out = None
     ws = _step_weights(weight, kmap, transpose_w)
-    gbuf = x.new_empty(2 * kmap.max_group if kmap.couples else kmap.max_group, x.shape[1])
-    chunks = kmap.segment_chunks(2, _chunk_pairs(c_out))
-    pbuf = x.new_empty(max(c[2].numel() for c in chunks), c_out)
-    for a, b, order, offsets in chunks:
-        s = 0
-        for key, rows_in, _, m in _steps(kmap, a, b):
-            n = rows_in.numel()
+    runs = kmap.schedule(2, _chunk_pairs(c_out), _piece_rows(x, x.shape[1], c_out))
+    gbuf = x.new_empty(_step_rows(runs), x.shape[1])
+    pbuf = x.new_empty(max(run.size for run in runs), c_out)
+    for run in runs:
+        for key, m, a, r, _, rows_in, _ in run.steps:
+            n = m * r
             g = torch.index_select(x, 0, rows_in, out=gbuf[:n])
-            _gemm(g, ws[key], pbuf[s : s + n], m)
-            s += n
-        part = _segment_sum(pbuf[:s], order, offsets)
+            _gemm(g, ws[key], pbuf[a : a + n], m)
+        part = _segment_sum(pbuf[: run.size], run.order, run.offsets)
         out = part if out is None else out.add_(part)
     # Accumulating into the sums (beta = 1) spares the GEMM an output of its own.
     if kmap.identity is not None:
@@ -128,7 +135,7 @@ def _pairs_conv(
 
 
 def _pairs_backward(x, weight, kmap, grad_out, need_x):
-    """Weight gradient (and input gradient) in one pass over the groups: the gathered
+    """Weight gradient (and input gradient) in one pass over the steps: the gathered
     output-gradient rows serve both."""
     grad_w = torch.zeros_like(weight)
     grad_x = None
@@ -140,26 +147,28 @@ def _pairs_backward(x, weight, kmap, grad_out, need_x):
     if not kmap.pairs:
         return (x.new_zeros(x.shape) if need_x and grad_x is None else grad_x), grad_w
     # Without an input gradient there is nothing to sum, so no plan to build: one run.
-    chunks = kmap.segment_chunks(1, _chunk_pairs(c_in)) if need_x else [(0, len(kmap.pairs))]
-    rows = 2 * kmap.max_group if kmap.couples else kmap.max_group
+    piece = _piece_rows(x, c_in, grad_out.shape[1])
+    if need_x:
+        runs = kmap.schedule(1, _chunk_pairs(c_in), piece)
+    else:
+        runs = kmap.schedule(0, kmap.num_pairs, piece)
+    rows = _step_rows(runs)
     xbuf = x.new_empty(rows, c_in)
     gbuf = grad_out.new_empty(rows, grad_out.shape[1])
-    pbuf = x.new_empty(max(c[2].numel() for c in chunks), c_in) if need_x else None
+    pbuf = x.new_empty(max(run.size for run in runs), c_in) if need_x else None
     wt = _step_weights(weight, kmap, transpose=True)
     # A couple's two weight gradients land in a (couples, 2, C_in, C_out) buffer first.
     gw = weight.new_empty(wt.shape[0], 2, *weight.shape[1:]) if kmap.couples else grad_w
-    for a, b, *plan in chunks:
-        s = 0
-        for key, rows_in, rows_out, m in _steps(kmap, a, b):
-            n = rows_in.numel()
+    for run in runs:
+        for key, m, a, r, first, rows_in, rows_out in run.steps:
+            n = m * r
             xg = torch.index_select(x, 0, rows_in, out=xbuf[:n])
             gg = torch.index_select(grad_out, 0, rows_out, out=gbuf[:n])
-            _gemm_tn(xg, gg, gw[key], m)
+            _gemm_tn(xg, gg, gw[key], m, add=not first)
             if need_x:
-                _gemm(gg, wt[key], pbuf[s : s + n], m)
-            s += n
+                _gemm(gg, wt[key], pbuf[a : a + n], m)
         if need_x:
-            part = _segment_sum(pbuf[:s], *plan)
+            part = _segment_sum(pbuf[: run.size], run.order, run.offsets)
             grad_x = part if grad_x is None else grad_x.add_(part)
     if kmap.couples:
         grad_w.index_copy_(0, kmap.weight_rows, gw.view(-1, *weight.shape[1:]))

@@ -59,6 +59,27 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
     return torch.tensor(list(itertools.product(axis, axis, axis)), dtype=torch.int64)
 
 
+@dataclass(frozen=True)
+class Run:
+    """Steps of a convolution whose products share one buffer and one segment sum
+    (:meth:`KernelMap.schedule`). ``steps``: (weight key, matrices m, first buffer row a, rows
+    per matrix r, whether it is the key's first piece, input rows, output rows); a step's
+    m * r products fill buffer rows [a, a + m * r), matrix by matrix, and its rows are those
+    of ``rows_in`` / ``rows_out`` there: the input and output row of every buffer row.
+    ``order`` / ``offsets``: the segment-sum plan over the rows of the schedule's side, as
+    ``embedding_bag`` takes it (``None`` without a side)."""
+
+    steps: list[tuple[int, int, int, int, bool, torch.Tensor, torch.Tensor]]
+    rows_in: torch.Tensor
+    rows_out: torch.Tensor
+    order: torch.Tensor | None
+    offsets: torch.Tensor | None
+
+    @property
+    def size(self) -> int:
+        return self.rows_in.numel()
+
+
 @dataclass
 class KernelMap:
     """Pairs of a convolution, grouped by kernel offset.
@@ -147,49 +168,81 @@ class KernelMap:
             )
         return self._rows["weights"]
 
-    def couple_rows(self, side: int) -> list[torch.Tensor]:
-        """Per couple, the rows of ``side`` (1: inputs, 2: outputs) of both groups, concatenated:
-        one gather fills both matrices of the couple's batched GEMM. Cached."""
-        if not self.couples:
-            raise ValueError("this map has no couples")
-        if side not in self._rows:
-            self._rows[side] = [self._rows_of(side, g, g + 2) for g in range(0, len(self.pairs), 2)]
-        return self._rows[side]
+    def schedule(self, side: int, limit: int, piece: int) -> list[Run]:
+        """The GEMM steps of a convolution over this map, in runs that share a product buffer
+        of at most ``limit`` rows (or one step), each run with the plan of a segment sum over
+        the rows of ``side`` (1: inputs, 2: outputs; 0: no plan). A step multiplies at most
+        about ``piece`` rows of a group, or of each group of a couple (one batched GEMM of two
+        matrices, the first group's rows then the second's), so that its gathered rows and its
+        products stay in a core's L2 cache: groups of 2 * ``piece`` rows or more are split into
+        equal pieces (of ``piece`` to 2 * ``piece`` rows). Cached.
 
-    def segment_chunks(
-        self, side: int, limit: int = 1 << 19
-    ) -> list[tuple[int, int, torch.Tensor, torch.Tensor]]:
-        """Runs of consecutive groups holding at most ``limit`` pairs (or one group), each with
-        the plan of a segment sum over the rows of ``side`` (1: inputs, 2: outputs): the run's
-        pair positions ordered by that row (stable, so by group within a row) and the offset of
-        every row's segment, as ``embedding_bag`` takes them. Cached.
-
-        Why: summing each row's products with one ``embedding_bag`` reads every product once and
-        writes every row once, about 2.5x faster on CPU than ``scatter_add_`` / ``index_add_``,
-        which read-modify-write the destination row for every pair. ``limit`` bounds the product
-        buffer of a run."""
-        key = (side, limit)
+        Why pieces: a batch of 32 submaps has offsets of 14k pairs, whose gathered rows
+        (3.6 MB at 64 channels) spill to L3 between the gather and the GEMM; pieces of 2048 rows
+        made the 64-channel k3 and k5 forward 15-17 % faster there (and change nothing in
+        groups that fit one piece). Why the plan: summing each row's products with one
+        ``embedding_bag`` reads every product once and writes every row once, about 2.5x faster
+        on CPU than ``scatter_add_`` / ``index_add_``, which read-modify-write the destination
+        row for every pair."""
+        key = (side, limit, piece)
         if key not in self._chunks:
-            runs, start, n = [], 0, 0
-            unit = 2 if self.couples else 1  # a run never splits a couple
-            for g in range(0, len(self.pairs), unit):
-                size = sum(p[1].numel() for p in self.pairs[g : g + unit])
-                if n and n + size > limit:
-                    runs.append((start, g))
-                    start, n = g, 0
-                n += size
-            if n:
-                runs.append((start, len(self.pairs)))
-            n_rows = self.n_in if side == 1 else self.n_out
-            chunks = []
-            for a, b in runs:
-                rows = self._rows_of(side, a, b)
+            self._chunks[key] = self._schedule(side, limit, max(1, piece))
+        return self._chunks[key]
+
+    def _schedule(self, side: int, limit: int, piece: int) -> list[Run]:
+        unit = 2 if self.couples else 1
+        # Every step: (key, matrices, first row of each matrix in its group, rows per matrix).
+        steps = []
+        for u, g in enumerate(range(0, len(self.pairs), unit)):
+            size = self.pairs[g][1].numel()
+            key = u if self.couples else self.pairs[g][0]
+            # Equal pieces of piece..2 * piece rows: no group is split below twice the size,
+            # and no piece is a small remainder.
+            step = -(-size // max(1, size // piece))
+            steps += [(key, unit, g, p0, min(step, size - p0)) for p0 in range(0, size, step)]
+        runs, current, n = [], [], 0
+        for step in steps:
+            if current and n + step[1] * step[4] > limit:
+                runs.append(current)
+                current, n = [], 0
+            current.append(step)
+            n += step[1] * step[4]
+        if current:
+            runs.append(current)
+        n_rows = self.n_in if side == 1 else self.n_out
+        out = []
+        for run in runs:
+            rows_in, rows_out = self._run_rows(run)
+            order = offsets = None
+            if side:
+                rows = rows_in if side == 1 else rows_out
                 order = torch.argsort(sort_keys(rows, n_rows), stable=True)
                 counts = torch.bincount(rows, minlength=n_rows)
                 offsets = torch.cumsum(counts, 0) - counts
-                chunks.append((a, b, order, offsets))
-            self._chunks[key] = chunks
-        return self._chunks[key]
+            starts = itertools.accumulate((m * r for _, m, _, _, r in run), initial=0)
+            # Each step's rows as views made once, not sliced on every call.
+            steps = [
+                (key, m, a, r, p0 == 0, rows_in[a : a + m * r], rows_out[a : a + m * r])
+                for (key, m, _, p0, r), a in zip(run, starts)
+            ]
+            out.append(Run(steps, rows_in, rows_out, order, offsets))
+        return out
+
+    def _run_rows(self, run) -> tuple[torch.Tensor, torch.Tensor]:
+        """Input and output rows of a run's products, in buffer order: views of the flat rows
+        when no group of the run is split, else a copy."""
+        first, last = run[0], run[-1]
+        whole = all(p0 == 0 and r == self.pairs[g][1].numel() for _, _, g, p0, r in run)
+        if whole:
+            return self._rows_of(1, first[2], last[2] + last[1]), self._rows_of(
+                2, first[2], last[2] + last[1]
+            )
+        parts = [
+            (self.pairs[g + i][1][p0 : p0 + r], self.pairs[g + i][2][p0 : p0 + r])
+            for _, m, g, p0, r in run
+            for i in range(m)
+        ]
+        return torch.cat([a for a, _ in parts]), torch.cat([b for _, b in parts])
 
     @property
     def num_pairs(self) -> int:
