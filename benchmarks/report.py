@@ -24,7 +24,7 @@ def sparse_conv_table(payload: dict) -> str:
         "",
         "| batch | layer | voxels in→out | pairs/out | map ms | fwd ms (map incl.) | spconv fwd ms "
         "| ours/spconv | spconv 1-thread ms (ours/it) | fwd+bwd ms | fwd+bwd % of GEMM peak "
-        "| peak MiB fwd / fwd+bwd |",
+        "(best repeat) | peak MiB fwd / fwd+bwd |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in payload["results"]:
@@ -37,10 +37,15 @@ def sparse_conv_table(payload: dict) -> str:
             f"| {r['pairs_per_output']:.1f} | {r['map_ms']:.2f} | {r['forward_ms']:.2f} "
             f"| {'—' if sp is None else f'{sp:.2f}'} | {'—' if ratio is None else f'{ratio:.2f}'} "
             f"| {_one_thread(r)} "
-            f"| {r['forward_backward_ms']:.2f} | {r['forward_backward_pct_of_gemm_peak']:.1f} "
-            f"| {mem_s} |"
+            f"| {r['forward_backward_ms']:.2f} | {r['forward_backward_pct_of_gemm_peak']:.1f}"
+            f"{_best_fb(r)} | {mem_s} |"
         )
     return "\n".join(lines)
+
+
+def _best_fb(r: dict) -> str:
+    best = r.get("forward_backward_pct_of_gemm_peak_best_rep")  # absent from older results
+    return "" if best is None else f" ({best:.1f})"
 
 
 def _header(payload: dict) -> str:

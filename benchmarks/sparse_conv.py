@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from common import (  # noqa: E402
     load_real_submaps,
     memory_in_child,
     peak_memory_mib,
+    time_reps,
     timeit,
     write_json,
 )
@@ -76,6 +78,9 @@ def set_pct(row: dict, peak: float) -> None:
     """The row's percentages of the GEMM peak ``peak``."""
     row["forward_pct_of_gemm_peak"] = 100 * row["forward_gflops"] / peak
     row["forward_backward_pct_of_gemm_peak"] = 100 * row["forward_backward_gflops"] / peak
+    row["forward_backward_pct_of_gemm_peak_best_rep"] = (
+        100 * row["forward_backward_gflops_best_rep"] / peak
+    )
 
 
 def layer_case(name, x_stem, x_s2, device):
@@ -160,7 +165,8 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
     t_fwd = timeit(calls["fwd"], device, reps)
     conv.kernel_map(x)
     t_fwd_c = timeit(calls["fwd_cached"], device, reps)
-    t_fb = timeit(calls["fwd_bwd"], device, reps)
+    fb_times = time_reps(calls["fwd_bwd"], device, reps)
+    t_fb = statistics.median(fb_times)
     row.update(
         map_ms=t_map * 1e3,
         forward_ms=t_fwd * 1e3,
@@ -168,6 +174,9 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
         forward_backward_ms=t_fb * 1e3,
         forward_gflops=flops_fwd / t_fwd_c / 1e9,
         forward_backward_gflops=(flops_fwd + flops_bwd) / t_fb / 1e9,
+        # The best repeat beside the median: on a shared machine the spread is the neighbours'.
+        forward_backward_ms_best=min(fb_times) * 1e3,
+        forward_backward_gflops_best_rep=(flops_fwd + flops_bwd) / min(fb_times) / 1e9,
         forward_gflops_map_included=flops_fwd / t_fwd / 1e9,
     )
     set_pct(row, peak)
@@ -223,7 +232,7 @@ def main(argv=None) -> int:
     for bs in batches:
         print(f"fp32 GEMM peak: {peaks.read():.1f} GFLOP/s on {device}")
         x, x_s2 = inputs(bs, device)
-        reps = {1: 20, 8: 10}.get(bs, 5)
+        reps = {1: 20, 8: 10}.get(bs, 9)
         if args.quick:
             reps = max(3, reps // 4)
         for name in LAYERS:
@@ -238,7 +247,8 @@ def main(argv=None) -> int:
                 f"map {row['map_ms']:7.2f} ms  fwd {row['forward_ms']:7.2f} ms"
                 + (f" (spconv {row['spconv_forward_ms']:7.2f} ms, x{ratio:.2f})" if ratio else "")
                 + f"  fwd+bwd {row['forward_backward_ms']:7.2f} ms "
-                f"= {row['forward_backward_pct_of_gemm_peak']:4.1f}% of peak"
+                f"= {row['forward_backward_pct_of_gemm_peak']:4.1f}% of peak "
+                f"(best {row['forward_backward_pct_of_gemm_peak_best_rep']:4.1f}%)"
             )
     peaks.read()
     print(
@@ -260,6 +270,11 @@ def main(argv=None) -> int:
             default=None,
         ),
         "k5_fwd_bwd_pct_of_peak_at_largest_batch": k5[0]["forward_backward_pct_of_gemm_peak"]
+        if k5
+        else None,
+        "k5_fwd_bwd_pct_of_peak_at_largest_batch_best_rep": k5[0][
+            "forward_backward_pct_of_gemm_peak_best_rep"
+        ]
         if k5
         else None,
     }
