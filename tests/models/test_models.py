@@ -209,6 +209,25 @@ def test_eval_chunking_gives_the_same_descriptors(name):
     torch.testing.assert_close(chunked, whole, rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", ["transloc3d", "minkloc3d"])
+def test_eval_forward_leaves_nothing_for_the_garbage_collector(name):
+    """Each eval group's coordinate sets and kernel maps are freed by reference counting as
+    soon as the group is done (no cycles): peak memory then does not grow with the batch."""
+    import gc
+
+    model = _tiny(name).eval()
+    model.eval_chunk_voxels = 150
+    clouds = [blob_cloud(s, n=100 + 60 * s) for s in range(6)]
+    model.embed(clouds)  # warm-up
+    gc.collect()
+    gc.disable()
+    try:
+        model.embed(clouds)
+        assert gc.collect() == 0
+    finally:
+        gc.enable()
+
+
 def test_split_clouds_keeps_whole_clouds():
     from tests.models.helpers import per_cloud, random_sparse
     from transloc3d.modules.segments import split_clouds

@@ -208,3 +208,49 @@ def test_prepare_kernel_maps_builds_the_widest_first():
     # The 3^3 map, taken from the 5^3 one, equals a fresh look-up.
     direct = km.submanifold_map(random_batch(seed=43).cset, 3, 1)
     assert _pairs(km.submanifold_map(x.cset, 3, 1)) == _pairs(direct)
+
+
+def test_sets_and_maps_are_freed_without_the_garbage_collector():
+    """No reference cycles between a set, its downsampled set and their kernel maps (the
+    coarse set's parent and a transposed map's way back are weak): dropping the tensors frees
+    them at once, instead of at the collector's next pass (eval groups piled up otherwise)."""
+    import gc
+    import weakref
+
+    from transloc3d.sparse import SparseConvTranspose3d, sparse_conv
+
+    gc.collect()
+    gc.disable()
+    try:
+        x = random_batch(seed=44).to(torch.float32)
+        down = SparseConv3d(3, 3, 2, stride=2)(x)
+        assert down.cset.parent is x.cset
+        up = SparseConvTranspose3d(3, 3, 2, stride=2)(down)
+        assert up.cset is x.cset
+        kmap = km.submanifold_map(x.cset, 3, 1)
+        t = kmap.transposed()
+        assert t.transposed() is kmap and kmap.transposed() is t
+        f = x.feats.detach().requires_grad_(True)
+        sparse_conv(f, SparseConv3d(3, 3, 3).weight, kmap, method="pairs").sum().backward()
+        refs = [weakref.ref(o) for o in (x.cset, down.cset, kmap, t)]
+        del x, down, up, kmap, t, f
+        assert [r() for r in refs] == [None] * 4
+    finally:
+        gc.enable()
+
+
+def test_a_coarse_set_outliving_its_parent_forgets_it():
+    x = random_batch(seed=45)
+    coarse, _ = x.cset.downsample(2)
+    assert coarse.parent is x.cset
+    del x
+    import gc
+
+    gc.collect()
+    assert coarse.parent is None
+    with pytest.raises(ValueError, match="out_coords"):
+        from transloc3d.sparse import SparseConvTranspose3d
+
+        SparseConvTranspose3d(3, 3, 2, stride=2).double()(
+            SparseTensor(coarse, torch.ones(len(coarse), 3, dtype=torch.float64))
+        )

@@ -14,6 +14,8 @@ PyTorch does not offer; for the common case a small dense column grid is faster 
 
 from __future__ import annotations
 
+import weakref
+
 import torch
 
 AXIS_BITS = 16
@@ -140,8 +142,15 @@ class CoordinateSet:
         self._batch_index: torch.Tensor | None = None
         self._batch_counts: torch.Tensor | None = None
         self.cache: dict = {}
-        #: The set this one was downsampled from (for transposed convolutions), if any.
-        self.parent: CoordinateSet | None = None
+        self._parent: weakref.ref[CoordinateSet] | None = None
+
+    @property
+    def parent(self) -> CoordinateSet | None:
+        """The set this one was downsampled from (for transposed convolutions), while it lives.
+        A weak reference: the finer set's cache holds this one, so a strong one back would make
+        a cycle that only the garbage collector frees, and a batch's sets and kernel maps would
+        outlive it (eval groups piled up: +115 MiB at batch 64)."""
+        return None if self._parent is None else self._parent()
 
     # -- basic facts --------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -214,6 +223,6 @@ class CoordinateSet:
                 _keys_sorted=(keys, torch.arange(keys.numel(), device=keys.device)),
                 _validate=False,
             )
-            out.parent = self
+            out._parent = weakref.ref(self)
             self.cache[key] = (out, inverse)
         return self.cache[key]

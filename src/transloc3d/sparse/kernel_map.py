@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import itertools
+import weakref
 from dataclasses import dataclass, field
 
 import torch
@@ -108,6 +109,7 @@ class KernelMap:
     _chunks: dict = field(init=False, default_factory=dict, repr=False)
     _rows: dict = field(init=False, default_factory=dict, repr=False)
     _transposed: KernelMap | None = field(init=False, default=None, repr=False)
+    _origin: weakref.ref[KernelMap] | None = field(init=False, default=None, repr=False)
     _table: NeighborTable | None = field(init=False, default=None, repr=False)
     #: (input rows, output rows, first pair of every group and the end), set by from_flat.
     _flat: tuple[torch.Tensor, torch.Tensor, list[int]] | None = field(
@@ -269,6 +271,9 @@ class KernelMap:
     def transposed(self) -> KernelMap:
         """The same pairs with input and output swapped (for transposed convolutions and input
         gradients). Cached."""
+        origin = None if self._origin is None else self._origin()
+        if origin is not None:
+            return origin
         if self._transposed is None:
             if self._flat is not None:
                 rows_in, rows_out, starts = self._flat
@@ -290,7 +295,9 @@ class KernelMap:
                     self.identity,
                     self.couples,
                 )
-            t._transposed = self
+            # The way back is weak: two maps holding each other would be a cycle that only
+            # the garbage collector frees.
+            t._origin = weakref.ref(self)
             self._transposed = t
         return self._transposed
 
@@ -724,9 +731,11 @@ def transposed_map(
 ) -> KernelMap:
     """Map of a transposed convolution from ``coarse`` back onto ``fine`` (its finer set):
     output voxel f gathers coarse voxel f - offset * fine.stride * dilation. Cached on coarse."""
-    # The cached value keeps ``fine`` alive, so its id cannot be reused by another set.
+    # Keyed by the id of ``fine`` and holding it weakly (a strong reference would close a cycle
+    # with fine's cache): a dead entry's id may belong to a new set, so the set is checked.
     key = ("tkmap", id(fine), kernel_size, stride, dilation)
-    if key not in coarse.cache:
+    cached = coarse.cache.get(key)
+    if cached is None or cached[0]() is not fine:
         if _is_block(kernel_size, stride, dilation) and coarse.parent is fine:
             _, kmap = strided_map(fine, kernel_size, stride, dilation)
             kmap = kmap.transposed()
@@ -734,5 +743,5 @@ def transposed_map(
             kmap = build_search(
                 coarse, fine, kernel_size, dilation, dilation * fine.stride, transposed=True
             )
-        coarse.cache[key] = (fine, kmap)
+        coarse.cache[key] = (weakref.ref(fine), kmap)
     return coarse.cache[key][1]
