@@ -123,9 +123,11 @@ class SparseTensor:
 
     def scale_clouds(self, per_cloud: torch.Tensor) -> torch.Tensor:
         """(N, C) features times their cloud's row of the (B, C) ``per_cloud``."""
-        starts = self.cloud_starts()
         grad = torch.is_grad_enabled() and (self.feats.requires_grad or per_cloud.requires_grad)
-        if grad or starts is None or self.batch_size > _SPAN_SCALE_MAX_CLOUDS:
+        # On a GPU one broadcast product beats a launch per cloud (and the spans' sync).
+        spans = not grad and self.device.type == "cpu" and self.batch_size <= _SPAN_SCALE_MAX_CLOUDS
+        starts = self.cloud_starts() if spans else None
+        if starts is None:
             return self.feats * self.broadcast(per_cloud)
         out = torch.empty_like(self.feats)
         ends = (starts + self.batch_counts).tolist()
