@@ -20,6 +20,7 @@ from transloc3d.modules import (
     ECA,
     AdaptiveReceptiveField,
     ExternalAttention,
+    ExternalTransformer,
     GeM,
     NetVLAD,
     branch_layers,
@@ -190,6 +191,27 @@ def test_external_attention_normalises_over_each_clouds_points():
     for rows in per_cloud(x, attn.transpose(0, 1)):
         sums = rows.sum(0)  # every (head, slot) column sums to ~1 over the cloud
         torch.testing.assert_close(sums, torch.ones_like(sums), rtol=0, atol=1e-6)
+
+
+def _lbr_reference(seq, rows: torch.Tensor) -> torch.Tensor:
+    """linear_bn_relu written out: the linear map (no bias), eval BN, ReLU."""
+    return torch.relu(bn_eval(rows @ seq[0].module.weight.t(), seq[1].module))
+
+
+@pytest.mark.parametrize("grad", [True, False])  # the autograd and the in-place inference paths
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_external_transformer_matches_per_cloud_reference(shuffle, grad):
+    tr = _eval_block(lambda: ExternalTransformer(8, [5, 3, 4], heads=2, out_channels=6))
+    x = random_sparse(8, channels=8, shuffle=shuffle)
+    with torch.set_grad_enabled(grad):
+        got = tr(x).feats
+    expected = []
+    for rows in per_cloud(x):
+        ys = [_lbr_reference(tr.input, rows)]
+        for layer in tr.layers:
+            ys.append(_ea_reference(layer, ys[-1]))
+        expected.append(_lbr_reference(tr.output, torch.cat(ys, 1)))
+    _assert_rows_close(x, got, expected)
 
 
 def test_external_attention_memory_init():
