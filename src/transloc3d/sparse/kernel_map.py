@@ -106,7 +106,7 @@ class KernelMap:
     identity: int | None = None
     couples: bool = False
     max_group: int = field(init=False)
-    _chunks: dict = field(init=False, default_factory=dict, repr=False)
+    _schedules: dict = field(init=False, default_factory=dict, repr=False)
     _rows: dict = field(init=False, default_factory=dict, repr=False)
     _transposed: KernelMap | None = field(init=False, default=None, repr=False)
     _origin: weakref.ref[KernelMap] | None = field(init=False, default=None, repr=False)
@@ -181,15 +181,15 @@ class KernelMap:
 
         Why pieces: a batch of 32 submaps has offsets of 14k pairs, whose gathered rows
         (3.6 MB at 64 channels) spill to L3 between the gather and the GEMM; pieces of 2048 rows
-        made the 64-channel k3 and k5 forward 15-17 % faster there (and change nothing in
-        groups that fit one piece). Why the plan: summing each row's products with one
-        ``embedding_bag`` reads every product once and writes every row once, about 2.5x faster
-        on CPU than ``scatter_add_`` / ``index_add_``, which read-modify-write the destination
-        row for every pair."""
+        made the 64-channel k5 forward 5-17 % and forward + backward 14-15 % faster there
+        (minima, side by side), and change nothing in groups that fit one piece. Why the plan:
+        summing each row's products with one ``embedding_bag`` reads every product once and
+        writes every row once, about 2.5x faster on CPU than ``scatter_add_`` / ``index_add_``,
+        which read-modify-write the destination row for every pair."""
         key = (side, limit, piece)
-        if key not in self._chunks:
-            self._chunks[key] = self._schedule(side, limit, max(1, piece))
-        return self._chunks[key]
+        if key not in self._schedules:
+            self._schedules[key] = self._schedule(side, limit, max(1, piece))
+        return self._schedules[key]
 
     def _schedule(self, side: int, limit: int, piece: int) -> list[Run]:
         unit = 2 if self.couples else 1
