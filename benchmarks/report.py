@@ -1,10 +1,12 @@
 """Render the benchmark JSON files under benchmarks/results/ as the README's markdown tables.
 
-python benchmarks/report.py [sparse_conv.json ...]
+python benchmarks/report.py [FILE.json ...]      # print the tables
+python benchmarks/report.py --readme README.md   # rewrite the README's table blocks
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 import sys
@@ -124,11 +126,16 @@ def update_readme(readme: Path) -> None:
 
 
 def main(argv: list[str]) -> int:
-    if argv[:1] == ["--readme"]:
-        update_readme(Path(argv[1]))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("files", nargs="*", type=Path, help="JSON results (default: all)")
+    parser.add_argument("--readme", type=Path, help="rewrite this README's table blocks")
+    args = parser.parse_args(argv)
+    if args.readme is not None:
+        update_readme(args.readme)
         return 0
-    files = [Path(a) for a in argv] or sorted(RESULTS.glob("*.json"))
-    for f in files:
+    for f in args.files or sorted(RESULTS.glob("*.json")):
+        if not f.is_file():
+            parser.error(f"no such results file: {f}")
         payload = json.loads(f.read_text())
         render = RENDERERS.get(payload.get("benchmark"))
         if render is None:
