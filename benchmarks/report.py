@@ -25,9 +25,9 @@ def sparse_conv_table(payload: dict) -> str:
         _header(payload),
         "",
         "| batch | layer | voxels in→out | pairs/out | map ms | fwd ms (map incl.) | spconv fwd ms "
-        "| ours/spconv | spconv 1-thread ms (ours/it) | fwd+bwd ms | fwd+bwd % of GEMM peak "
-        "(best repeat) | peak MiB fwd / fwd+bwd |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ours/spconv | GEMMs alone ms (map + GEMMs)/spconv | spconv 1-thread ms (ours/it) "
+        "| fwd+bwd ms | fwd+bwd % of GEMM peak (best repeat) | peak MiB fwd / fwd+bwd |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in payload["results"]:
         sp = r.get("spconv_forward_ms")
@@ -38,11 +38,18 @@ def sparse_conv_table(payload: dict) -> str:
             f"| {r['batch']} | {r['layer']} | {r['voxels_in']}→{r['voxels_out']} "
             f"| {r['pairs_per_output']:.1f} | {r['map_ms']:.2f} | {r['forward_ms']:.2f} "
             f"| {'—' if sp is None else f'{sp:.2f}'} | {'—' if ratio is None else f'{ratio:.2f}'} "
-            f"| {_one_thread(r)} "
+            f"| {_floor(r)} | {_one_thread(r)} "
             f"| {r['forward_backward_ms']:.2f} | {r['forward_backward_pct_of_gemm_peak']:.1f}"
             f"{_best_fb(r)} | {mem_s} |"
         )
     return "\n".join(lines)
+
+
+def _floor(r: dict) -> str:
+    t, ratio = r.get("gemm_only_ms"), r.get("ratio_map_plus_gemms_vs_spconv")
+    if t is None:
+        return "—"
+    return f"{t:.2f}" + ("" if ratio is None else f" ({ratio:.2f})")
 
 
 def _best_fb(r: dict) -> str:

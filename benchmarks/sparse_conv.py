@@ -81,6 +81,8 @@ def set_pct(row: dict, peak: float) -> None:
     row["forward_backward_pct_of_gemm_peak_best_rep"] = (
         100 * row["forward_backward_gflops_best_rep"] / peak
     )
+    flops = 2 * row["pairs"] * row["in_channels"] * row["out_channels"]
+    row["forward_gemms_at_peak_ms"] = flops / (peak * 1e9) * 1e3
 
 
 def layer_case(name, x_stem, x_s2, device):
@@ -127,7 +129,35 @@ def layer_case(name, x_stem, x_s2, device):
         conv.weight.grad = None
 
     calls = {"build": build, "fwd": fwd_with_map, "fwd_cached": fwd_cached, "fwd_bwd": fwd_bwd}
+    if need_x:
+        calls["gemm_only"] = gemm_only_call(kmap, conv.weight.detach(), device)
     return row, x, conv, calls, flops_fwd, flops_bwd
+
+
+def gemm_only_call(kmap, weight: torch.Tensor, device):
+    """The forward's GEMMs alone, one per offset (one batched GEMM per couple) on contiguous
+    operands made beforehand: what any gather-GEMM-sum engine on this map spends in PyTorch's
+    GEMMs, before a single row is gathered or summed."""
+    c_in, c_out = weight.shape[1:]
+    unit = 2 if kmap.couples else 1
+    sizes = [kmap.pairs[g][1].numel() for g in range(0, len(kmap.pairs), unit)]
+    rows = max(sizes, default=0) * unit
+    g = torch.Generator(device="cpu").manual_seed(1)
+    a = torch.randn(max(rows, kmap.n_out), c_in, generator=g).to(device)
+    out = torch.empty(max(rows, kmap.n_out), c_out, device=device)
+    w = weight[: unit * len(sizes)].reshape(-1, unit, c_in, c_out)
+
+    def gemm_only():
+        with torch.no_grad():
+            for i, n in enumerate(sizes):
+                if unit == 2:
+                    torch.bmm(a[: 2 * n].view(2, n, c_in), w[i], out=out[: 2 * n].view(2, n, c_out))
+                else:
+                    torch.mm(a[:n], w[i, 0], out=out[:n])
+            if kmap.identity is not None:
+                torch.mm(a[: kmap.n_out], weight[kmap.identity], out=out[: kmap.n_out])
+
+    return gemm_only
 
 
 def layer_memory(calls: dict, device: torch.device) -> dict:
@@ -166,6 +196,8 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
     conv.kernel_map(x)
     t_fwd_c = timeit(calls["fwd_cached"], device, reps)
     fb_times = time_reps(calls["fwd_bwd"], device, reps)
+    if "gemm_only" in calls:
+        row["gemm_only_ms"] = timeit(calls["gemm_only"], device, reps) * 1e3
     t_fb = statistics.median(fb_times)
     row.update(
         map_ms=t_map * 1e3,
@@ -195,6 +227,11 @@ def bench_layer(name, x_stem, x_s2, device, reps, peak):
         t_sp = timeit(sp_fwd, device, reps)
         row["spconv_forward_ms"] = t_sp * 1e3
         row["ratio_forward_vs_spconv"] = t_fwd / t_sp
+        if "gemm_only_ms" in row:
+            # A floor: our map build plus the GEMMs alone, with no gather and no sum.
+            row["ratio_map_plus_gemms_vs_spconv"] = (row["map_ms"] + row["gemm_only_ms"]) / (
+                t_sp * 1e3
+            )
         a, b = sp_fwd().features, sp_fwd().features
         # spconv's CPU scatter-add races between threads: two identical calls differ.
         row["spconv_run_to_run_max_abs_diff"] = float((a - b).abs().max())

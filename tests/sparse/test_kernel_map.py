@@ -15,14 +15,15 @@ def _pairs(kmap: km.KernelMap) -> set[tuple[int, int, int]]:
 
 
 @pytest.mark.parametrize("n_rows", [1, 2, 300, 1 << 16, (1 << 16) + 1, 70000])
-def test_sort_keys_sort_like_the_rows(n_rows):
+@pytest.mark.parametrize("size", [5000, km.NUMPY_SORT_BELOW + 3])
+def test_stable_argsort_equals_an_int64_stable_sort(n_rows, size):
+    # Both the numpy path (small int16 sorts) and torch's radix path, at both key widths.
     g = torch.Generator().manual_seed(n_rows)
-    rows = torch.randint(0, n_rows, (5000,), generator=g)
+    rows = torch.randint(0, n_rows, (size,), generator=g)
     rows[:2] = torch.tensor([0, n_rows - 1])  # both ends of the range
-    keys = km.sort_keys(rows, n_rows)
-    assert keys.dtype == (torch.int16 if n_rows <= 1 << 16 else torch.int32)
-    expected = torch.argsort(rows, stable=True)
-    assert torch.equal(torch.argsort(keys, stable=True), expected)
+    order = km.stable_argsort(rows, n_rows)
+    assert order.dtype == torch.int64
+    assert torch.equal(order, torch.argsort(rows, stable=True))
 
 
 def _storage(t: torch.Tensor) -> int:

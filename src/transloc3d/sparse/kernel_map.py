@@ -23,6 +23,7 @@ import itertools
 import weakref
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from transloc3d.sparse.coords import (
@@ -45,13 +46,27 @@ def kernel_axis_offsets(kernel_size: int) -> list[int]:
     return list(range(lo, lo + kernel_size))
 
 
-def sort_keys(rows: torch.Tensor, n_rows: int) -> torch.Tensor:
-    """The narrowest integer keys ordered as ``rows`` (values in [0, ``n_rows``)): PyTorch sorts
-    integers by radix, so its cost follows the key's width (measured on CPU: int16 keys sort
-    1.7x faster than int32, int32 2x faster than int64)."""
+#: Below this many elements a stable int16 argsort on CPU goes through numpy (see
+#: :func:`stable_argsort`).
+NUMPY_SORT_BELOW = 1 << 16
+
+
+def stable_argsort(rows: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Stable argsort of int64 ``rows`` whose values lie in [0, ``n_rows``), as int64.
+
+    PyTorch sorts integers by radix, so its cost follows the key's width (measured on CPU:
+    int16 keys sort 1.7x faster than int32, int32 2x faster than int64): the keys are the
+    narrowest integers that hold ``n_rows`` values. Below about 2^15 elements, though, its CPU
+    sort is a comparison sort (0.77 ms for 30k int16 keys, against 0.42 ms for 100k), while
+    numpy's stable sort of int16 is a radix sort at every size (0.14 ms for 30k): small sorts,
+    the plans of every batch-1 map, go through numpy."""
     if n_rows <= 1 << 16:
-        return (rows - (1 << 15)).to(torch.int16)
-    return rows.to(torch.int32) if n_rows <= 1 << 31 else rows
+        keys = (rows - (1 << 15)).to(torch.int16)
+        if keys.device.type == "cpu" and keys.numel() < NUMPY_SORT_BELOW:
+            return torch.from_numpy(np.argsort(keys.numpy(), kind="stable"))
+    else:
+        keys = rows.to(torch.int32) if n_rows <= 1 << 31 else rows
+    return torch.argsort(keys, stable=True)
 
 
 def kernel_offsets(kernel_size: int) -> torch.Tensor:
@@ -218,7 +233,7 @@ class KernelMap:
             order = offsets = None
             if side:
                 rows = rows_in if side == 1 else rows_out
-                order = torch.argsort(sort_keys(rows, n_rows), stable=True)
+                order = stable_argsort(rows, n_rows)
                 counts = torch.bincount(rows, minlength=n_rows)
                 offsets = torch.cumsum(counts, 0) - counts
             starts = itertools.accumulate((m * r for _, m, _, _, r in run), initial=0)
@@ -719,7 +734,7 @@ def _block_map(src: CoordinateSet, dst: CoordinateSet, parent_row: torch.Tensor,
             rounding_mode="floor",
         )
         gid = (rel[:, 0] * k + rel[:, 1]) * k + rel[:, 2]
-    order = torch.argsort(sort_keys(gid, k**3), stable=True)
+    order = stable_argsort(gid, k**3)
     counts = torch.bincount(gid, minlength=k**3).tolist()
     return KernelMap.from_flat(
         list(range(k**3)), order, parent_row[order], counts, len(src), len(dst)
