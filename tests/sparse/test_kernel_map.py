@@ -109,6 +109,25 @@ def test_grid_refuses_a_kernel_beyond_its_padding_and_looks_up_by_z():
     assert torch.equal(g3.lookup_by_z(xy), g3.lookup(xy).permute(2, 0, 1))
 
 
+@pytest.mark.parametrize("k,d,stride", [(3, 1, 1), (5, 1, 2), (3, 2, 1), (4, 1, 1)])
+def test_window_codes_find_the_pairs_of_the_whole_table(k, d, stride, monkeypatch):
+    x = random_batch(seed=36 + k, stride=stride)
+    grid = km._grid(x.cset, x.cset, k, d, x.cset.stride)
+    xy = list(range(k * k))
+    table = grid.lookup_by_z(xy).view(k, -1)
+    for j, (q, rows) in enumerate(grid.hits_by_z(xy)):
+        expected = (table[j] >= 0).nonzero().squeeze(1)
+        assert torch.equal(q, expected) and torch.equal(rows, table[j][expected])
+    # Both builders in build_grid give the same groups in the same order, equal to search's.
+    by_table = km.build_grid(x.cset, x.cset, k, d, x.cset.stride)
+    monkeypatch.setattr(km, "CODES_FROM", 0)
+    by_codes = km.build_grid(x.cset, x.cset, k, d, x.cset.stride)
+    assert [w for w, _, _ in by_codes.pairs] == [w for w, _, _ in by_table.pairs]
+    for (_, i, o), (_, i2, o2) in zip(by_codes.pairs, by_table.pairs, strict=True):
+        assert torch.equal(i, i2) and torch.equal(o, o2)
+    assert _pairs(by_codes) == _pairs(km.build_search(x.cset, x.cset, k, d, d * x.cset.stride))
+
+
 def test_maps_of_isolated_voxels_have_only_the_identity():
     coords = torch.tensor([[0, 0, 0, 0], [0, 9, 9, 9], [1, 0, 0, 0]], dtype=torch.int32)
     x = SparseTensor(coords, torch.randn(3, 2, dtype=torch.float64))

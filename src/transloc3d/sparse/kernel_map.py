@@ -37,6 +37,8 @@ from transloc3d.sparse.coords import (
 
 #: Above this many entries in the grid builder's tables the search builder is used instead.
 GRID_BUDGET = 1 << 26
+#: From this many look-ups on, :func:`build_grid` finds its pairs through window codes.
+CODES_FROM = 1 << 21
 
 
 def kernel_axis_offsets(kernel_size: int) -> list[int]:
@@ -527,6 +529,38 @@ class _Grid:
             torch.index_select(cells[j * self.dilation :], 0, starts, out=out[j].view(-1))
         return out
 
+    def window_codes(self) -> torch.Tensor:
+        """(n_cells,) uint8 occupancy of every z window: bit j is set where cell
+        s + j * dilation holds an input voxel (made once per kernel, shared)."""
+        key = ("codes", self.k, self.dilation)
+        if key not in self._shared:
+            occ = (self.cells_of_rows() >= 0).to(torch.uint8)
+            codes = occ.clone()
+            for j in range(1, self.k):
+                shift = j * self.dilation
+                codes[:-shift].bitwise_or_(occ[shift:].bitwise_left_shift(j))
+            self._shared[key] = codes
+        return self._shared[key]
+
+    def hits_by_z(self, xy: list[int]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """For every z offset j: (positions q = c * n_out + o, input rows) of the look-ups of
+        output o in column offset xy[c] that find a voxel, q ascending. The pairs of
+        :meth:`lookup_by_z`, found through :meth:`window_codes`: one byte gathered per window
+        instead of k rows, and the windows that hold no voxel dropped before the per-offset
+        scans. More operations, fewer entries: pays from a few million look-ups on
+        (:data:`CODES_FROM`)."""
+        starts = self.starts(xy).view(-1)
+        codes = self.window_codes().index_select(0, starts)
+        q = codes.nonzero().squeeze(1)
+        codes, starts = codes.index_select(0, q), starts.index_select(0, q)
+        cells = self.cells_of_rows()
+        out = []
+        for j in range(self.k):
+            sel = codes.bitwise_and(1 << j).nonzero().squeeze(1)
+            rows = cells.index_select(0, starts.index_select(0, sel).add_(j * self.dilation))
+            out.append((q.index_select(0, sel), rows))
+        return out
+
     def lookup(self, xy: list[int]) -> torch.Tensor:
         """(n_xy, n_out, k): the input row at every z offset of those columns, or -1."""
         found = self.windows(self.cells_of_rows()).index_select(0, self.starts(xy).view(-1))
@@ -575,26 +609,55 @@ def build_grid(
     wanted = set(rows)
     # The (x, y) column offsets that hold a wanted row; each yields k rows, one per z offset.
     xy_all = sorted({w // k for w in rows})
+    # Window codes (:meth:`_Grid.hits_by_z`) take about 6 more operations per z offset than one
+    # scan of the whole table and scan 2-5x fewer entries. Measured (minima, side by side):
+    # equal at 0.9M look-ups (the 5^3 map of 14k voxels, 4.5 ms), 19 % faster at 4M (the 5^3 map
+    # of 62k voxels: 17.1 against 21.0 ms), 15 % slower at 0.2M (a 3^3 map of 14k voxels).
+    codes = k <= 8 and len(xy_all) * k * n_out >= CODES_FROM
     # Look up a block of column offsets at once: few calls for small sets, temporaries that stay
-    # in cache (about 2^18 entries) for large ones.
-    block = max(1, (1 << 18) // max(n_out, 1))
+    # in cache for large ones.
+    block = max(1, (1 << (20 if codes else 18)) // max(n_out, 1))
     pairs = []
     for b0 in range(0, len(xy_all), block):
         xy = xy_all[b0 : b0 + block]
-        # (k, n_xy * n_out): for every z offset, the input row each look-up finds, or -1.
-        table = grid.lookup_by_z(xy).view(k, -1)
-        flat = (table >= 0).view(-1).nonzero().squeeze(1)
-        n_groups = k * len(xy)
-        bounds = torch.arange(n_out, n_groups * n_out, n_out, device=table.device)
-        cuts = torch.searchsorted(flat, bounds)
-        ins = torch.tensor_split(table.view(-1)[flat].to(torch.int64), cuts)
-        outs = torch.tensor_split(flat.remainder_(n_out), cuts)
-        # Group g is z offset g // n_xy of column offset xy[g % n_xy].
-        for g in range(n_groups):
-            w = xy[g % len(xy)] * k + g // len(xy)
-            if w in wanted:
-                pairs.append((w, ins[g], outs[g]))
+        found = _hits_by_codes(grid, xy) if codes else _hits_by_table(grid, xy)
+        # Group (j, c) is z offset j of column offset xy[c]; its outputs ascend.
+        for j, (ins, outs) in enumerate(found):
+            for c, w in enumerate(v * k + j for v in xy):
+                if w in wanted:
+                    pairs.append((w, ins[c], outs[c]))
     return KernelMap(pairs, len(src), len(dst))
+
+
+def _hits_by_table(grid: _Grid, xy: list[int]):
+    """Per z offset: the (input rows, output rows) of every column offset of ``xy``, from one
+    scan of the whole look-up table."""
+    n_out, n_xy = grid.n_out, len(xy)
+    # (k * n_xy * n_out): for every z offset, the input row each look-up finds, or -1.
+    table = grid.lookup_by_z(xy).view(-1)
+    q = (table >= 0).nonzero().squeeze(1)
+    cuts = torch.searchsorted(q, torch.arange(n_out, table.numel(), n_out, device=q.device))
+    ins = torch.tensor_split(table[q].to(torch.int64), cuts)
+    outs = torch.tensor_split(q.remainder_(n_out), cuts)
+    return [
+        (ins[j * n_xy : (j + 1) * n_xy], outs[j * n_xy : (j + 1) * n_xy]) for j in range(grid.k)
+    ]
+
+
+def _hits_by_codes(grid: _Grid, xy: list[int]):
+    """:func:`_hits_by_table` through the grid's window codes (:meth:`_Grid.hits_by_z`)."""
+    n_out = grid.n_out
+    bounds = torch.arange(n_out, len(xy) * n_out, n_out, device=grid.dcol.device)
+    found = []
+    for q, rows in grid.hits_by_z(xy):
+        cuts = torch.searchsorted(q, bounds)
+        found.append(
+            (
+                torch.tensor_split(rows.to(torch.int64), cuts),
+                torch.tensor_split(q.remainder_(n_out), cuts),
+            )
+        )
+    return found
 
 
 def submanifold_table(cset: CoordinateSet, kernel_size: int, dilation: int) -> NeighborTable:
