@@ -112,9 +112,11 @@ def test_branch_weights_sum_to_one_per_voxel_and_channel():
     torch.testing.assert_close(w.sum(1), torch.ones(len(x), 8, dtype=torch.float64))
 
 
-def test_arf_fusion_matches_reference():
+@pytest.mark.parametrize("grad", [True, False])
+def test_arf_fusion_matches_reference(grad):
     """Given the branch outputs, the fusion written out per voxel: T = sum_i delta_i(x_i),
-    softmax over branches of BN(phi T), output sum_i w_i x_i."""
+    softmax over branches of BN(phi T), output sum_i w_i x_i. Both fusions: with autograd
+    (softmax, unbind) and without (in place)."""
     torch.manual_seed(0)
     x = random_sparse(3, channels=8)
     arf = AdaptiveReceptiveField(8, branches=4).double().eval()
@@ -127,9 +129,21 @@ def test_arf_fusion_matches_reference():
     logits = bn_eval(pointwise(t, arf.phi[0]), arf.phi[1].module).view(-1, 4, 8)
     w_ref = torch.exp(logits) / torch.exp(logits).sum(1, keepdim=True)
     y_ref = sum(w_ref[:, i] * outs[i] for i in range(4))
-    y, w = arf(x, return_weights=True)
-    torch.testing.assert_close(w, w_ref)
-    torch.testing.assert_close(y.feats, y_ref)
+    with torch.set_grad_enabled(grad):
+        y, w = arf(x, return_weights=True)
+    assert y.feats.requires_grad == grad
+    torch.testing.assert_close(w, w_ref.detach())
+    torch.testing.assert_close(y.feats, y_ref.detach())
+
+
+def test_arf_gradients_match_finite_differences():
+    # The autograd fusion (softmax, unbind, addcmul) through every branch, ECA and phi.
+    torch.manual_seed(0)
+    x = random_sparse(2, channels=4)
+    arf = AdaptiveReceptiveField(4, branches=3).double().eval()
+    randomise_batchnorm(arf)
+    feats = x.feats.detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: arf(x.replace(v)).feats, (feats,))
 
 
 def test_arf_branch_eca_is_per_cloud():
