@@ -71,6 +71,46 @@ def test_flat_maps_keep_groups_and_couples_as_views():
         assert wt == w and torch.equal(it, o) and torch.equal(ot, i)
 
 
+def test_small_couples_share_padded_batched_steps(monkeypatch):
+    x = random_batch(seed=32, channels=4)
+    kmap = km.submanifold_map(x.cset, 5, 1)
+    sizes = [kmap.pairs[g][1].numel() for g in range(0, len(kmap.pairs), 2)]
+    batch = sorted(sizes)[len(sizes) // 2]  # half of the couples are small
+    (run,) = kmap.schedule(2, 1 << 20, 1 << 20, batch)
+    batched = [step for step in run.steps if isinstance(step[0], torch.Tensor)]
+    assert batched and len(batched) < len(run.steps)
+    seen = []
+    for ids, m, a, r, first, ri, ro in run.steps:
+        if not isinstance(ids, torch.Tensor):
+            seen.append(ids)
+            continue
+        assert m == 2 * ids.numel() <= 2 * km.COUPLES_PER_STEP and first
+        assert torch.equal(ri, run.rows_in[a : a + m * r])
+        assert torch.equal(ro, run.rows_out[a : a + m * r])
+        assert r == max(sizes[c] for c in ids.tolist()) <= batch
+        for j, c in enumerate(ids.tolist()):
+            for half in (0, 1):
+                g, lo = 2 * c + half, a + (2 * j + half) * r
+                n = kmap.pairs[g][1].numel()
+                assert torch.equal(run.rows_in[lo : lo + n], kmap.pairs[g][1])
+                assert torch.equal(run.rows_out[lo : lo + n], kmap.pairs[g][2])
+                assert bool((run.rows_out[lo + n : lo + r] == kmap.n_out).all())
+        seen += ids.tolist()
+    assert sorted(seen) == list(range(len(sizes)))  # every couple exactly once
+    # The plan holds every real pair once and no padding row.
+    real = (run.rows_out < kmap.n_out).nonzero().squeeze(1)
+    assert torch.equal(run.order.sort().values, real)
+    counts = torch.bincount(run.rows_out[real], minlength=kmap.n_out)
+    assert torch.equal(run.offsets, torch.cumsum(counts, 0) - counts)
+    # The convolution over batched steps equals the one without.
+    from transloc3d.sparse import functional
+
+    w = torch.randn(125, 4, 4, dtype=torch.float64)
+    y = functional.sparse_conv(x.feats, w, kmap, method="pairs")
+    monkeypatch.setattr(functional, "BATCH_ROWS", 0)
+    torch.testing.assert_close(y, functional.sparse_conv(x.feats, w, kmap, method="pairs"))
+
+
 def test_from_flat_rejects_sizes_that_do_not_cover_the_rows():
     i = torch.arange(4)
     with pytest.raises(ValueError, match="every pair"):

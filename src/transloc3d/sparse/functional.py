@@ -48,6 +48,11 @@ PRODUCT_BUFFER_BYTES = 1 << 27
 PIECE_BYTES = 1 << 19
 
 
+#: Couples of at most this many rows per group share batched GEMM steps in sums over the
+#: output rows (:meth:`KernelMap.schedule`'s ``batch``).
+BATCH_ROWS = 512
+
+
 def _chunk_pairs(channels: int) -> int:
     return max(1, PRODUCT_BUFFER_BYTES // (4 * channels))
 
@@ -117,14 +122,18 @@ def _pairs_conv(
         return x.new_zeros(n_out, c_out) if bias is None else bias.expand(n_out, c_out).clone()
     out = None
     ws = _step_weights(weight, kmap, transpose_w)
-    runs = kmap.schedule(2, _chunk_pairs(c_out), _piece_rows(x, x.shape[1], c_out))
+    runs = kmap.schedule(2, _chunk_pairs(c_out), _piece_rows(x, x.shape[1], c_out), BATCH_ROWS)
     gbuf = x.new_empty(_step_rows(runs), x.shape[1])
     pbuf = x.new_empty(max(run.size for run in runs), c_out)
     for run in runs:
         for key, m, a, r, _, rows_in, _ in run.steps:
             n = m * r
             g = torch.index_select(x, 0, rows_in, out=gbuf[:n])
-            _gemm(g, ws[key], pbuf[a : a + n], m)
+            if isinstance(key, torch.Tensor):  # several small couples, padded to r rows each
+                w = ws.index_select(0, key).view(m, *ws.shape[2:])
+                torch.bmm(g.view(m, r, -1), w, out=pbuf[a : a + n].view(m, r, c_out))
+            else:
+                _gemm(g, ws[key], pbuf[a : a + n], m)
         part = _segment_sum(pbuf[: run.size], run.order, run.offsets)
         out = part if out is None else out.add_(part)
     # Accumulating into the sums (beta = 1) spares the GEMM an output of its own.

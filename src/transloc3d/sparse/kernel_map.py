@@ -35,6 +35,9 @@ from transloc3d.sparse.coords import (
     pack_keys,
 )
 
+#: Small couples multiplied per batched GEMM step (see :meth:`KernelMap.schedule`).
+COUPLES_PER_STEP = 4
+
 #: Above this many entries in the grid builder's tables the search builder is used instead.
 GRID_BUDGET = 1 << 26
 #: From this many look-ups on, :func:`build_grid` finds its pairs through window codes.
@@ -84,10 +87,13 @@ class Run:
     per matrix r, whether it is the key's first piece, input rows, output rows); a step's
     m * r products fill buffer rows [a, a + m * r), matrix by matrix, and its rows are those
     of ``rows_in`` / ``rows_out`` there: the input and output row of every buffer row.
-    ``order`` / ``offsets``: the segment-sum plan over the rows of the schedule's side, as
-    ``embedding_bag`` takes it (``None`` without a side)."""
+    A step of several small couples (``batch`` in :meth:`KernelMap.schedule`) has as key the
+    int64 tensor of its couples and pads each matrix to r rows: padding rows gather input row
+    0 and have output row ``n_out``, outside the plan. ``order`` / ``offsets``: the
+    segment-sum plan over the rows of the schedule's side, as ``embedding_bag`` takes it
+    (``None`` without a side)."""
 
-    steps: list[tuple[int, int, int, int, bool, torch.Tensor, torch.Tensor]]
+    steps: list[tuple[int | torch.Tensor, int, int, int, bool, torch.Tensor, torch.Tensor]]
     rows_in: torch.Tensor
     rows_out: torch.Tensor
     order: torch.Tensor | None
@@ -187,7 +193,7 @@ class KernelMap:
             )
         return self._rows["weights"]
 
-    def schedule(self, side: int, limit: int, piece: int) -> list[Run]:
+    def schedule(self, side: int, limit: int, piece: int, batch: int = 0) -> list[Run]:
         """The GEMM steps of a convolution over this map, in runs that share a product buffer
         of at most ``limit`` rows (or one step), each run with the plan of a segment sum over
         the rows of ``side`` (1: inputs, 2: outputs; 0: no plan). A step multiplies at most
@@ -202,23 +208,40 @@ class KernelMap:
         (minima, side by side), and change nothing in groups that fit one piece. Why the plan:
         summing each row's products with one ``embedding_bag`` reads every product once and
         writes every row once, about 2.5x faster on CPU than ``scatter_add_`` / ``index_add_``,
-        which read-modify-write the destination row for every pair."""
-        key = (side, limit, piece)
+        which read-modify-write the destination row for every pair.
+
+        ``batch``: couples of at most that many rows per group are multiplied
+        :data:`COUPLES_PER_STEP` at a time, by size, as one batched GEMM of matrices padded to
+        the largest (for sums over the outputs only: padding rows are no pairs). Why: a batch-1
+        5^3 map has 62 couples of about 230 rows, and a GEMM call of two such matrices runs
+        far below the peak; four couples per call made its GEMMs 1.3 -> 0.9 ms."""
+        key = (side, limit, piece, batch)
         if key not in self._schedules:
-            self._schedules[key] = self._schedule(side, limit, max(1, piece))
+            self._schedules[key] = self._schedule(side, limit, max(1, piece), batch)
         return self._schedules[key]
 
-    def _schedule(self, side: int, limit: int, piece: int) -> list[Run]:
+    def _schedule(self, side: int, limit: int, piece: int, batch: int = 0) -> list[Run]:
         unit = 2 if self.couples else 1
-        # Every step: (key, matrices, first row of each matrix in its group, rows per matrix).
-        steps = []
+        if not self.couples or side != 2:
+            batch = 0  # padded rows: harmless only where nothing but the output plan reads them
+        # Every step: (key, matrices, first row of each matrix in its group, rows per matrix);
+        # batched steps: (couple ids, matrices, groups, rows per matrix).
+        steps, small = [], []
         for u, g in enumerate(range(0, len(self.pairs), unit)):
             size = self.pairs[g][1].numel()
+            if size <= batch:
+                small.append((size, u, g))
+                continue
             key = u if self.couples else self.pairs[g][0]
             # Equal pieces of piece..2 * piece rows: no group is split below twice the size,
             # and no piece is a small remainder.
             step = -(-size // max(1, size // piece))
             steps += [(key, unit, g, p0, min(step, size - p0)) for p0 in range(0, size, step)]
+        small.sort()
+        for c0 in range(0, len(small), COUPLES_PER_STEP):
+            chunk = small[c0 : c0 + COUPLES_PER_STEP]
+            ids = torch.tensor([u for _, u, _ in chunk], device=self.pairs[0][1].device)
+            steps.append((ids, 2 * len(chunk), [g for _, _, g in chunk], None, chunk[-1][0]))
         runs, current, n = [], [], 0
         for step in steps:
             if current and n + step[1] * step[4] > limit:
@@ -235,13 +258,17 @@ class KernelMap:
             order = offsets = None
             if side:
                 rows = rows_in if side == 1 else rows_out
-                order = stable_argsort(rows, n_rows)
-                counts = torch.bincount(rows, minlength=n_rows)
+                # Padding rows (output n_rows) sort last and are left out of the plan.
+                padded = any(p0 is None for _, _, _, p0, _ in run)
+                order = stable_argsort(rows, n_rows + padded)
+                counts = torch.bincount(rows, minlength=n_rows + padded)[:n_rows]
                 offsets = torch.cumsum(counts, 0) - counts
+                if padded:
+                    order = order[: int(counts.sum())]
             starts = itertools.accumulate((m * r for _, m, _, _, r in run), initial=0)
             # Each step's rows as views made once, not sliced on every call.
             steps = [
-                (key, m, a, r, p0 == 0, rows_in[a : a + m * r], rows_out[a : a + m * r])
+                (key, m, a, r, not p0, rows_in[a : a + m * r], rows_out[a : a + m * r])
                 for (key, m, _, p0, r), a in zip(run, starts)
             ]
             out.append(Run(steps, rows_in, rows_out, order, offsets))
@@ -249,18 +276,30 @@ class KernelMap:
 
     def _run_rows(self, run) -> tuple[torch.Tensor, torch.Tensor]:
         """Input and output rows of a run's products, in buffer order: views of the flat rows
-        when no group of the run is split, else a copy."""
+        when no group of the run is split or batched, else a copy."""
         first, last = run[0], run[-1]
         whole = all(p0 == 0 and r == self.pairs[g][1].numel() for _, _, g, p0, r in run)
         if whole:
             return self._rows_of(1, first[2], last[2] + last[1]), self._rows_of(
                 2, first[2], last[2] + last[1]
             )
-        parts = [
-            (self.pairs[g + i][1][p0 : p0 + r], self.pairs[g + i][2][p0 : p0 + r])
-            for _, m, g, p0, r in run
-            for i in range(m)
-        ]
+        parts = []
+        for _, m, g, p0, r in run:
+            if p0 is not None:
+                parts += [
+                    (self.pairs[g + i][1][p0 : p0 + r], self.pairs[g + i][2][p0 : p0 + r])
+                    for i in range(m)
+                ]
+                continue
+            for c in g:  # a batched step: each group padded to r rows
+                for i in (c, c + 1):
+                    rows_in, rows_out = self.pairs[i][1:]
+                    pad = r - rows_in.numel()
+                    parts.append((rows_in, rows_out))
+                    if pad:
+                        parts.append(
+                            (rows_in.new_zeros(pad), rows_out.new_full((pad,), self.n_out))
+                        )
         return torch.cat([a for a, _ in parts]), torch.cat([b for _, b in parts])
 
     @property
