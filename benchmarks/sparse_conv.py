@@ -35,7 +35,7 @@ from common import (  # noqa: E402
     timeit,
     write_json,
 )
-from transloc3d.sparse import SparseConv3d, SparseTensor, collate  # noqa: E402
+from transloc3d.sparse import SparseConv3d, SparseTensor, collate, functional  # noqa: E402
 from transloc3d.utils.runtime import exact_rss_mode, tune_allocator  # noqa: E402
 
 try:
@@ -135,25 +135,25 @@ def layer_case(name, x_stem, x_s2, device):
 
 
 def gemm_only_call(kmap, weight: torch.Tensor, device):
-    """The forward's GEMMs alone, one per offset (one batched GEMM per couple) on contiguous
-    operands made beforehand: what any gather-GEMM-sum engine on this map spends in PyTorch's
-    GEMMs, before a single row is gathered or summed."""
+    """The forward's GEMMs alone, as the forward groups them (one per offset, one batched GEMM
+    per couple or per few small couples; whole groups, no L2 pieces), on operands made
+    beforehand and reused by every GEMM (so they stay in cache): a lower bound on what any
+    gather-GEMM-sum engine on this map spends in PyTorch's GEMMs, before a single row is
+    gathered or summed."""
     c_in, c_out = weight.shape[1:]
-    unit = 2 if kmap.couples else 1
-    sizes = [kmap.pairs[g][1].numel() for g in range(0, len(kmap.pairs), unit)]
-    rows = max(sizes, default=0) * unit
+    (run,) = kmap.schedule(2, kmap.num_pairs, 1 << 40, functional.BATCH_ROWS)
+    shapes = [(m, r) for _, m, _, r, _, _, _ in run.steps]
+    rows = max([m * r for m, r in shapes] + [kmap.n_out])
     g = torch.Generator(device="cpu").manual_seed(1)
-    a = torch.randn(max(rows, kmap.n_out), c_in, generator=g).to(device)
-    out = torch.empty(max(rows, kmap.n_out), c_out, device=device)
-    w = weight[: unit * len(sizes)].reshape(-1, unit, c_in, c_out)
+    a = torch.randn(rows, c_in, generator=g).to(device)
+    out = torch.empty(rows, c_out, device=device)
+    w = torch.randn(max((m for m, _ in shapes), default=1), c_in, c_out, generator=g).to(device)
 
     def gemm_only():
         with torch.no_grad():
-            for i, n in enumerate(sizes):
-                if unit == 2:
-                    torch.bmm(a[: 2 * n].view(2, n, c_in), w[i], out=out[: 2 * n].view(2, n, c_out))
-                else:
-                    torch.mm(a[:n], w[i, 0], out=out[:n])
+            for m, r in shapes:
+                x, y = a[: m * r].view(m, r, c_in), out[: m * r].view(m, r, c_out)
+                torch.bmm(x, w[:m], out=y)
             if kmap.identity is not None:
                 torch.mm(a[: kmap.n_out], weight[kmap.identity], out=out[: kmap.n_out])
 
