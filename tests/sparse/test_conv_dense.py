@@ -269,3 +269,41 @@ def test_kernels_as_wide_as_the_stride_match_dense(k, s):
     (ref * ref.detach()).sum().backward()
     torch.testing.assert_close(feats.grad, f_dense.grad, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(conv.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("trial", range(12))
+def test_pairs_conv_matches_dense_under_random_schedules(trial, monkeypatch):
+    """Random product-buffer, piece, batching sizes: runs of one step or many, split groups,
+    batched small couples between plain steps; outputs and both gradients, and the input
+    gradient alone (the transposed map's schedule)."""
+    from transloc3d.sparse import functional
+
+    g = torch.Generator().manual_seed(trial)
+
+    def pick(options):
+        return options[int(torch.randint(len(options), (1,), generator=g))]
+
+    k, d = pick([3, 5]), pick([1, 2])
+    sizes = tuple(
+        int(n)
+        for n in torch.randint(1, 60, (int(torch.randint(1, 6, (1,), generator=g)),), generator=g)
+    )
+    x = random_batch(seed=100 + trial, sizes=sizes, box=pick([4, 7, 10]), channels=3)
+    monkeypatch.setattr(functional, "BATCH_ROWS", pick([0, 1, 3, 8, 512]))
+    monkeypatch.setattr(functional, "PRODUCT_BUFFER_BYTES", pick([8 * 4 * 3, 1 << 10, 1 << 27]))
+    monkeypatch.setattr(functional, "PIECE_BYTES", pick([2 * 4 * 3, 64 * 4, 1 << 19]))
+    monkeypatch.setattr(km, "COUPLES_PER_STEP", pick([1, 2, 4, 7]))
+    kmap = km.submanifold_map(x.cset, k, d)
+    weight = torch.randn(k**3, 3, 3, dtype=torch.float64, generator=g)
+    feats = x.feats.clone().requires_grad_(True)
+    w = weight.clone().requires_grad_(True)
+    y = sparse_conv(feats, w, kmap, method="pairs")
+    f_dense, w_dense = x.feats.clone().requires_grad_(True), weight.clone().requires_grad_(True)
+    ref = dense_conv(x.replace(f_dense), w_dense, k, 1, d, x.coords)
+    assert_same_outputs_and_grads(y, ref, [feats, w], [f_dense, w_dense])
+    only_x = x.feats.clone().requires_grad_(True)
+    probe = torch.randn(y.shape, dtype=torch.float64, generator=g)
+    (sparse_conv(only_x, weight, kmap, method="pairs") * probe).sum().backward()
+    f_ref = x.feats.clone().requires_grad_(True)
+    (dense_conv(x.replace(f_ref), weight, k, 1, d, x.coords) * probe).sum().backward()
+    torch.testing.assert_close(only_x.grad, f_ref.grad, rtol=1e-6, atol=1e-6)

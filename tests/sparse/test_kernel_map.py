@@ -102,13 +102,21 @@ def test_small_couples_share_padded_batched_steps(monkeypatch):
     assert torch.equal(run.order.sort().values, real)
     counts = torch.bincount(run.rows_out[real], minlength=kmap.n_out)
     assert torch.equal(run.offsets, torch.cumsum(counts, 0) - counts)
-    # The convolution over batched steps equals the one without.
+    # The convolution over batched and plain steps mixed equals the one without batching, in
+    # one run and in runs of a few steps (whose plain steps then skip the batched couples'
+    # groups: their rows are no slice of the flat rows).
     from transloc3d.sparse import functional
 
     w = torch.randn(125, 4, 4, dtype=torch.float64)
-    y = functional.sparse_conv(x.feats, w, kmap, method="pairs")
     monkeypatch.setattr(functional, "BATCH_ROWS", 0)
-    torch.testing.assert_close(y, functional.sparse_conv(x.feats, w, kmap, method="pairs"))
+    ref = functional.sparse_conv(x.feats, w, kmap, method="pairs")
+    monkeypatch.setattr(functional, "BATCH_ROWS", batch)
+    for buffer in (1 << 27, 4 * 4 * sum(sizes) * 2 // 3):
+        monkeypatch.setattr(functional, "PRODUCT_BUFFER_BYTES", buffer)
+        runs = kmap.schedule(2, functional._chunk_pairs(4), 1 << 20, batch)
+        assert (len(runs) > 2) == (buffer < 1 << 27)
+        y = functional.sparse_conv(x.feats, w, kmap, method="pairs")
+        torch.testing.assert_close(y, ref)
 
 
 def test_from_flat_rejects_sizes_that_do_not_cover_the_rows():

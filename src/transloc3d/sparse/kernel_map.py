@@ -276,9 +276,11 @@ class KernelMap:
 
     def _run_rows(self, run) -> tuple[torch.Tensor, torch.Tensor]:
         """Input and output rows of a run's products, in buffer order: views of the flat rows
-        when no group of the run is split or batched, else a copy."""
+        when the run's steps are whole groups one after the other, else a copy."""
         first, last = run[0], run[-1]
         whole = all(p0 == 0 and r == self.pairs[g][1].numel() for _, _, g, p0, r in run)
+        # Batched small couples leave gaps between the other steps' groups.
+        whole = whole and all(b[2] == a[2] + a[1] for a, b in zip(run, run[1:], strict=False))
         if whole:
             return self._rows_of(1, first[2], last[2] + last[1]), self._rows_of(
                 2, first[2], last[2] + last[1]
