@@ -271,11 +271,10 @@ def test_kernels_as_wide_as_the_stride_match_dense(k, s):
     torch.testing.assert_close(conv.weight.grad, w_dense.grad, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("trial", range(12))
-def test_pairs_conv_matches_dense_under_random_schedules(trial, monkeypatch):
-    """Random product-buffer, piece, batching sizes: runs of one step or many, split groups,
-    batched small couples between plain steps; outputs and both gradients, and the input
-    gradient alone (the transposed map's schedule)."""
+def _random_engine(trial: int, monkeypatch):
+    """A seeded chooser, and the engine's buffer, piece, batching and map-builder sizes set at
+    random from it (one step per run or many, split groups, batched small couples between
+    plain steps, window codes, the search builder)."""
     from transloc3d.sparse import functional
 
     g = torch.Generator().manual_seed(trial)
@@ -283,27 +282,62 @@ def test_pairs_conv_matches_dense_under_random_schedules(trial, monkeypatch):
     def pick(options):
         return options[int(torch.randint(len(options), (1,), generator=g))]
 
-    k, d = pick([3, 5]), pick([1, 2])
-    sizes = tuple(
-        int(n)
-        for n in torch.randint(1, 60, (int(torch.randint(1, 6, (1,), generator=g)),), generator=g)
-    )
-    x = random_batch(seed=100 + trial, sizes=sizes, box=pick([4, 7, 10]), channels=3)
     monkeypatch.setattr(functional, "BATCH_ROWS", pick([0, 1, 3, 8, 512]))
     monkeypatch.setattr(functional, "PRODUCT_BUFFER_BYTES", pick([8 * 4 * 3, 1 << 10, 1 << 27]))
     monkeypatch.setattr(functional, "PIECE_BYTES", pick([2 * 4 * 3, 64 * 4, 1 << 19]))
     monkeypatch.setattr(km, "COUPLES_PER_STEP", pick([1, 2, 4, 7]))
-    kmap = km.submanifold_map(x.cset, k, d)
-    weight = torch.randn(k**3, 3, 3, dtype=torch.float64, generator=g)
+    monkeypatch.setattr(km, "CODES_FROM", pick([0, 1 << 21]))
+    monkeypatch.setattr(km, "GRID_BUDGET", pick([1 << 26, 16]))
+    sizes = tuple(int(n) for n in torch.randint(1, 60, (pick([1, 2, 3, 4, 5]),), generator=g))
+    return g, pick, sizes
+
+
+def _check_conv(x, weight, kmap, method, k, s, d, out_coords, g):
+    """Outputs and both gradients against the dense oracle, then the input gradient alone
+    (the transposed map's schedule)."""
     feats = x.feats.clone().requires_grad_(True)
-    w = weight.clone().requires_grad_(True)
-    y = sparse_conv(feats, w, kmap, method="pairs")
-    f_dense, w_dense = x.feats.clone().requires_grad_(True), weight.clone().requires_grad_(True)
-    ref = dense_conv(x.replace(f_dense), w_dense, k, 1, d, x.coords)
+    w = weight.detach().clone().requires_grad_(True)
+    y = sparse_conv(feats, w, kmap, method=method)
+    f_dense, w_dense = x.feats.clone().requires_grad_(True), weight.detach().clone()
+    w_dense.requires_grad_(True)
+    ref = dense_conv(x.replace(f_dense), w_dense, k, s, d, out_coords)
     assert_same_outputs_and_grads(y, ref, [feats, w], [f_dense, w_dense])
     only_x = x.feats.clone().requires_grad_(True)
     probe = torch.randn(y.shape, dtype=torch.float64, generator=g)
-    (sparse_conv(only_x, weight, kmap, method="pairs") * probe).sum().backward()
+    (sparse_conv(only_x, weight.detach(), kmap, method=method) * probe).sum().backward()
     f_ref = x.feats.clone().requires_grad_(True)
-    (dense_conv(x.replace(f_ref), weight, k, 1, d, x.coords) * probe).sum().backward()
+    (dense_conv(x.replace(f_ref), w_dense.detach(), k, s, d, out_coords) * probe).sum().backward()
     torch.testing.assert_close(only_x.grad, f_ref.grad, rtol=1e-6, atol=1e-6)
+    return y
+
+
+@pytest.mark.parametrize("trial", range(12))
+def test_pairs_conv_matches_dense_under_random_schedules(trial, monkeypatch):
+    """Submanifold maps through the pairs evaluation under random engine sizes."""
+    g, pick, sizes = _random_engine(trial, monkeypatch)
+    k, d = pick([3, 5]), pick([1, 2])
+    x = random_batch(seed=100 + trial, sizes=sizes, box=pick([4, 7, 10]), channels=3)
+    weight = torch.randn(k**3, 3, 3, dtype=torch.float64, generator=g)
+    _check_conv(x, weight, km.submanifold_map(x.cset, k, d), "pairs", k, 1, d, x.coords, g)
+
+
+@pytest.mark.parametrize("trial", range(16))
+def test_convs_match_dense_under_random_configurations(trial, monkeypatch):
+    """Random kernel, stride, dilation, input stride, channels and evaluation under random
+    engine sizes; for strided convs also the transposed conv back onto the input's voxels."""
+    g, pick, sizes = _random_engine(1000 + trial, monkeypatch)
+    k, s = pick([1, 2, 3, 4, 5]), pick([1, 1, 2, 3])
+    d = pick([1, 2]) if k > 1 and s == 1 else 1
+    c_in = pick([1, 3, 6])
+    x = random_batch(200 + trial, sizes, pick([4, 7, 10]), pick([1, 2, 4]), c_in)
+    conv = SparseConv3d(c_in, 3, k, stride=s, dilation=d).double()
+    out_set, kmap = conv.kernel_map(x)
+    method = pick([None, "pairs", "columns"])
+    if method == "pairs" and isinstance(kmap, km.NeighborTable):
+        kmap = km.submanifold_map(x.cset, k, d)
+    y = _check_conv(x, conv.weight, kmap, method, k, s, d, out_set.coords, g)
+    if s > 1 and k >= s:  # conv_transpose3d covers every fine voxel only then
+        out = SparseTensor(out_set, y.detach())
+        up = SparseConvTranspose3d(3, c_in, k, stride=s).double()
+        z_ref = dense_conv_transpose(out, up.weight.detach(), k, s, 1, x)
+        torch.testing.assert_close(up(out, out_coords=x).feats, z_ref, rtol=1e-6, atol=1e-6)
