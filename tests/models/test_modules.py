@@ -26,6 +26,7 @@ from transloc3d.modules import (
     branch_layers,
     eca_kernel_size,
 )
+from transloc3d.modules.segments import cloud_spans
 from transloc3d.sparse import SparseTensor
 
 
@@ -194,6 +195,30 @@ def test_external_attention_matches_per_cloud_reference(shuffle, grad):
     with torch.set_grad_enabled(grad):
         got = ea(x).feats
     _assert_rows_close(x, got, [_ea_reference(ea, r) for r in per_cloud(x)])
+
+
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_external_attention_gradients_match_autograd_of_the_reference(shuffle):
+    """The hand-written backward of the attention core: input and every parameter's gradient
+    equal autograd's through the per-cloud reference, and finite differences."""
+    ea = _eval_block(lambda: ExternalAttention(8, memory_size=5, heads=2))
+    x = random_sparse(6, channels=8, shuffle=shuffle)
+    feats = x.feats.clone().requires_grad_(True)
+    got = ea(x.replace(feats)).feats
+    probe = torch.randn_like(got)
+    grads = torch.autograd.grad((got * probe).sum(), [feats, *ea.parameters()])
+    ref_feats = x.feats.clone().requires_grad_(True)
+    order, spans = cloud_spans(x)
+    rows = ref_feats if order is None else ref_feats[order]
+    ref = torch.cat([_ea_reference(ea, rows[a:b]) for a, b in spans])
+    target = probe if order is None else probe[order]
+    ref_grads = torch.autograd.grad((ref * target).sum(), [ref_feats, *ea.parameters()])
+    for a, b in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(a, b)
+    # gradcheck perturbs its inputs in place: the memory parameter itself is one of them.
+    assert torch.autograd.gradcheck(
+        lambda v, m: ea(x.replace(v)).feats, (feats, ea.memory), fast_mode=True
+    )
 
 
 def test_external_attention_normalises_over_each_clouds_points():

@@ -19,6 +19,80 @@ def linear_bn_relu(in_channels: int, out_channels: int) -> SparseSequential:
     )
 
 
+class _AttentionCore(torch.autograd.Function):
+    """The doubly normalised attention of every head over each cloud's rows, with a
+    hand-derived backward pass, one (cloud, head) block at a time.
+
+    ``q`` (N, C): queries, rows grouped by cloud as ``spans`` gives them; ``memory`` (C, S):
+    the keys; ``values`` (S, C). For head j and cloud b: ``E = softmax_S(q_j M_j)``,
+    ``c = sum over the cloud's rows of E``, output ``E (V_j / (c + eps))``. Saves E (as
+    autograd would save the softmax) and 1 / (c + eps). Why by hand: autograd ran this over
+    whole (H, N, S) tensors, with the per-cloud split and concatenation, a division and the
+    softmax each costing passes over memory in both directions; here each block's backward
+    stays in L2. Forward + backward at 32 submaps: 196 -> 159 ms at S = 256, 106 -> 98 ms at
+    S = 128, unchanged at S = 64 (its small GEMMs and per-block calls dominate); a training
+    step 2.75 -> 2.66 s.
+
+    Backward, per block, with g the output gradient and i = 1 / (c + eps):
+    ``dV_j = i * (E^T g)``, ``dA = g V_j^T``, ``t = rowdot(V_j, E^T g)`` (= sum_rows dA * E),
+    ``dE = i * (dA - i * t)`` (c depends on every row of the cloud), then the softmax's
+    ``dZ = E * (dE - rowsum(dE * E))``, ``dq_j = dZ M_j^T``, ``dM_j = q_j^T dZ``.
+    """
+
+    @staticmethod
+    def forward(ctx, q, memory, values, spans, heads: int, eps: float):
+        n, c = q.shape
+        s_ = memory.shape[1]
+        d = c // heads
+        mem = memory.view(heads, d, s_)
+        vals = values.view(s_, heads, d)
+        e_all = q.new_empty(heads, n, s_)
+        inv = q.new_empty(len(spans), heads, s_)
+        out = q.new_empty(n, c)
+        for b, (start, end) in enumerate(spans):
+            for j in range(heads):
+                cols = slice(j * d, (j + 1) * d)
+                e = e_all[j, start:end]
+                torch.mm(q[start:end, cols], mem[j], out=e)
+                e.sub_(e.amax(1, keepdim=True)).exp_()
+                e.div_(e.sum(1, keepdim=True))
+                torch.add(e.sum(0), eps, out=inv[b, j]).reciprocal_()
+                torch.mm(e, vals[:, j] * inv[b, j][:, None], out=out[start:end, cols])
+        ctx.save_for_backward(q, memory, values, e_all, inv)
+        ctx.spans, ctx.heads = spans, heads
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        q, memory, values, e_all, inv = ctx.saved_tensors
+        spans, heads = ctx.spans, ctx.heads
+        g_all = grad_out.contiguous()
+        n, c = q.shape
+        s_ = memory.shape[1]
+        d = c // heads
+        mem = memory.view(heads, d, s_)
+        vals = values.view(s_, heads, d)
+        dq = torch.empty_like(q)
+        dmem = torch.zeros_like(mem)
+        dvals = torch.zeros_like(vals)
+        block = q.new_empty(max(end - start for start, end in spans) * s_)
+        for b, (start, end) in enumerate(spans):
+            for j in range(heads):
+                cols = slice(j * d, (j + 1) * d)
+                e, g, i, v = e_all[j, start:end], g_all[start:end, cols], inv[b, j], vals[:, j]
+                eg = e.t() @ g
+                dvals[:, j].addcmul_(eg, i[:, None])
+                t = (v * eg).sum(1)
+                da = block[: (end - start) * s_].view(end - start, s_)
+                torch.mm(g, v.t(), out=da)
+                da.sub_(t * i).mul_(i)
+                da.sub_((da * e).sum(1, keepdim=True)).mul_(e)
+                torch.mm(da, mem[j].t(), out=dq[start:end, cols])
+                dmem[j].addmm_(q[start:end, cols].t(), da)
+        return dq, dmem.view(c, s_), dvals.view(s_, c), None, None, None
+
+
 class ExternalAttention(nn.Module):
     """One external-attention layer with offset attention (TransLoc3D's EA layer).
 
@@ -110,24 +184,16 @@ class ExternalAttention(nn.Module):
         return x.replace(offset.relu_().add_(x.feats))
 
     def _forward_autograd(self, x: SparseTensor) -> SparseTensor:
-        n, h = len(x), self.heads
-        d = self.channels // h
-        attn = self.slot_softmax(x)
-        values = self.value(self.memory.t()).view(self.memory_size, h, d).transpose(0, 1)
-        # Per cloud, A_b / colsum_b @ V == A_b @ (V / colsum_b^T): dividing the (S, d) values
-        # instead of the (N, S) attention saves two passes over the largest tensor.
+        feats = x.feats
         order, spans = cloud_spans(x)
         if order is not None:
-            attn = attn.index_select(1, order)
-        parts = []
-        # split, not slicing: a slice's backward allocates a zero tensor of the full size.
-        for a in attn.split([e - s for s, e in spans], dim=1):
-            col = a.sum(1).unsqueeze(2)  # (H, S, 1)
-            parts.append(torch.bmm(a, values / (col + self.eps)))
-        out = torch.cat(parts, 1)  # (H, N, d)
+            feats = feats.index_select(0, order)
+        values = self.value(self.memory.t())
+        out = _AttentionCore.apply(
+            self.query(feats).contiguous(), self.memory, values, spans, self.heads, self.eps
+        )
         if order is not None:
-            out = out.index_select(1, inverse_order(order))
-        out = out.transpose(0, 1).reshape(n, self.channels)
+            out = out.index_select(0, inverse_order(order))
         offset = conv_norm(self.transform, self.norm, x.replace(out - x.feats)).feats
         return x.replace(x.feats + torch.relu(offset))
 
