@@ -7,6 +7,7 @@ import pytest
 
 from transloc3d.data import sequences as S
 from transloc3d.data.benchmark import load_benchmark, validate_bins
+from transloc3d.data.preprocess import clean_points
 from transloc3d.data.protocol import build_test_sets
 
 PTS = np.array([[1.0, 2.0, 3.0], [-4.5, 0.25, 7.0], [0.0, -1.0, 2.5]])
@@ -61,15 +62,6 @@ def test_poses_formats_and_errors(tmp_path):
         S.read_kitti_scan(tmp_path / "v.bin")
 
 
-def test_remove_ground_follows_a_slope():
-    rng = np.random.default_rng(0)
-    xy = rng.uniform(0, 40, (5000, 2))
-    ground = np.c_[xy, 0.1 * xy[:, 0] + rng.normal(0, 0.02, 5000)]  # a 10% slope
-    pole = np.c_[np.full((200, 2), 20.0), np.linspace(2.5, 6.0, 200)]
-    kept = S.remove_ground(np.concatenate([ground, pole]), 0.3, 2.0)
-    assert len(kept) == 200 and np.allclose(kept[:, :2], 20.0)
-
-
 # Velodyne -> camera rotation as in KITTI: camera x right, y down, z forward.
 TR = np.array([[0, -1, 0, 0], [0, 0, -1, -0.08], [1, 0, 0, -0.27], [0, 0, 0, 1.0]])
 
@@ -114,7 +106,8 @@ def test_kitti_sequence_to_submaps(tmp_path, cli_main):
     windows = S.sequence_windows(mats, cfg)
     assert [c for c, _ in windows] == [10, 15, 20]  # centres every 5 m, 10 m from either end
     assert windows[0][1] == list(range(0, 20))
-    pts = S.window_points(files, mats, reader, *windows[0], cfg, {})
+    pts = S.window_points(files, mats, reader, windows[0][1], {})
+    pts = clean_points(pts, cfg.preprocess(), centre=mats[windows[0][0]][:2, 3])
     assert (pts[:, 2] > -1.73 + 0.3).all()  # the ground is gone, the wall and poles are kept
     assert np.isclose(pts[:, 1], 6.0).sum() > 1000 and np.isclose(pts[:, 1], -4.0).sum() > 100
     assert (np.abs(pts[:, 0] - 10.0) <= 15.0).all()

@@ -20,6 +20,11 @@ from transloc3d.data.benchmark import (
     write_bin,
     write_locations_csv,
 )
+from transloc3d.data.preprocess import (
+    EmptySubmapError,
+    SubmapPreprocess,
+    preprocess_with_count,
+)
 from transloc3d.utils.io import atomic_dir
 
 POINTS = 4096
@@ -229,23 +234,9 @@ class SequenceConfig:
     ground_cell: float = 2.0
     seed: int = 0
 
-
-def remove_ground(points: np.ndarray, threshold: float, cell: float) -> np.ndarray:
-    """Drop points within ``threshold`` of the local ground: the lowest point of their ``cell``
-    metre grid cell (follows slopes, no plane fit needed); a cell whose lowest point is far above
-    its neighbours' (a car roof, a canopy with no ground seen below) uses their 3 x 3 minimum."""
-    from scipy.ndimage import minimum_filter
-
-    if len(points) == 0:
-        return points
-    ij = np.floor((points[:, :2] - points[:, :2].min(0)) / cell).astype(np.int64)
-    grid = np.full(ij.max(0) + 1, np.inf)
-    np.minimum.at(grid, (ij[:, 0], ij[:, 1]), points[:, 2])
-    around = minimum_filter(grid, size=3, mode="nearest")
-    # Neighbours on a slope lie up to ~cell * slope lower; only a step higher than 1 m marks a
-    # cell without ground.
-    grid = np.where(grid > around + 1.0, around, grid)
-    return points[points[:, 2] > grid[ij[:, 0], ij[:, 1]] + threshold]
+    def preprocess(self) -> SubmapPreprocess:
+        """The per-submap parameters, as the recogniser applies them to a query."""
+        return SubmapPreprocess(self.crop, self.ground, self.ground_cell, POINTS, self.seed)
 
 
 def sequence_layout(dataset: str, cfg: SequenceConfig) -> DatasetLayout:
@@ -313,18 +304,15 @@ def sequence_windows(mats: np.ndarray, cfg: SequenceConfig) -> list[tuple[int, l
     return out
 
 
-def window_points(files, mats, reader, centre: int, scans: list[int], cfg, cache: dict):
-    """World-frame points of one submap: cropped, ground removed (before resampling)."""
+def window_points(files, mats, reader, scans: list[int], cache: dict) -> np.ndarray:
+    """The scans of one submap in the first sensor's frame, before preprocessing."""
     parts = []
     for s in scans:
         if s not in cache:
             p = reader(files[s])
             cache[s] = p @ mats[s][:3, :3].T + mats[s][:3, 3]
         parts.append(cache[s])
-    pts = np.concatenate(parts)
-    ctr = mats[centre][:2, 3]
-    pts = pts[(np.abs(pts[:, :2] - ctr) <= cfg.crop).all(1) & np.isfinite(pts).all(1)]
-    return remove_ground(pts, cfg.ground, cfg.ground_cell)
+    return np.concatenate(parts)
 
 
 def prepare_sequence(
@@ -341,7 +329,6 @@ def prepare_sequence(
     """Write out/<dataset>/<run>/<folder>/<timestamp>.bin and its CSV, and a protocol.json whose
     test set has every run of the dataset as database and queries (the whole area)."""
     from transloc3d.data.protocol import dataset_protocol, write_protocol_file
-    from transloc3d.data.synth.generate import fit_exact, normalise
 
     cfg = cfg or SequenceConfig()
     files, mats, stamps, reader = load_sequence(fmt, scans, poses, calib, times)
@@ -353,7 +340,8 @@ def prepare_sequence(
             f"{out / dataset / PROTOCOL_FILE}: its runs use {existing.layout.test.folder}, "
             f"this one would use {layout.test.folder}: use the same window and spacing"
         )
-    rng = np.random.default_rng(cfg.seed)
+    pre = cfg.preprocess()
+    rng = np.random.default_rng(pre.seed)
     cache: dict[int, np.ndarray] = {}
     padded = 0
     windows = sequence_windows(mats, cfg)
@@ -362,14 +350,15 @@ def prepare_sequence(
     with atomic_dir(out / dataset / run) as tmp:
         names, positions = [], []
         for centre, idx in windows:
-            pts = window_points(files, mats, reader, centre, idx, cfg, cache)
+            pts = window_points(files, mats, reader, idx, cache)
             for s in [s for s in cache if s < idx[0]]:
                 del cache[s]  # windows move forward: earlier scans are not needed again
-            if len(pts) == 0:
+            try:
+                cloud, kept = preprocess_with_count(pts, pre, mats[centre][:2, 3], rng)
+            except EmptySubmapError:
                 continue
-            cloud, pad = fit_exact(pts, POINTS, rng)
-            padded += pad
-            write_bin(tmp / layout.test.folder / f"{stamps[centre]}.bin", normalise(cloud))
+            padded += kept < POINTS
+            write_bin(tmp / layout.test.folder / f"{stamps[centre]}.bin", cloud)
             names.append(str(stamps[centre]))
             x, y = mats[centre][:2, 3]
             positions.append((y, x))
