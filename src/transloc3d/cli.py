@@ -19,6 +19,10 @@ from transloc3d import __version__
 COMMAND_MODULES = (
     "transloc3d.data.commands",
     "transloc3d.models.commands",
+    "transloc3d.train.commands",
+    "transloc3d.eval.commands",
+    "transloc3d.retrieval.commands",
+    "transloc3d.viz.commands",
 )
 
 

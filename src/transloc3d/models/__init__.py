@@ -5,6 +5,13 @@
 """
 
 from transloc3d.models.base import PlaceRecognitionNet
+from transloc3d.models.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    load_model,
+    read_checkpoint,
+    save_checkpoint,
+)
 from transloc3d.models.config import (
     CONFIGS,
     MinkLoc3DConfig,
@@ -20,6 +27,8 @@ from transloc3d.models.transloc3d import TransLoc3D
 
 __all__ = [
     "CONFIGS",
+    "Checkpoint",
+    "CheckpointError",
     "MODELS",
     "MinkLoc3D",
     "MinkLoc3DConfig",
@@ -32,5 +41,8 @@ __all__ = [
     "count_flops",
     "count_parameters",
     "load_config",
+    "load_model",
     "model_info",
+    "read_checkpoint",
+    "save_checkpoint",
 ]

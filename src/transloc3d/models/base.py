@@ -34,6 +34,11 @@ class PlaceRecognitionNet(nn.Module):
 
     #: About five 4096-point submaps at voxel size 0.01.
     eval_chunk_voxels: int | None = 16384
+    #: :meth:`embed` refuses clouds reaching beyond this (the submaps lie in [-1, 1]; training
+    #: augmentation moves points a few hundredths beyond): a scan in metres is no submap.
+    max_abs_coordinate: float = 1.5
+    #: Set by :func:`transloc3d.models.load_model`: the checkpoint's hash (config and weights).
+    checkpoint_hash: str | None = None
 
     def __init__(self, config):
         super().__init__()
@@ -96,10 +101,22 @@ class PlaceRecognitionNet(nn.Module):
         Quantises at the config's ``voxel_size`` and batches ``batch_size`` clouds at a time,
         under ``torch.inference_mode()`` and in eval mode (running BN statistics, so each
         descriptor depends on its own cloud only); the previous train/eval mode is restored.
+        A cloud with a coordinate beyond :attr:`max_abs_coordinate` is refused: raw metres
+        must first become a submap (:func:`transloc3d.data.preprocess.preprocess_points`).
         """
         clouds = list(clouds)
         if not clouds:
             raise ValueError("embed needs at least one cloud")
+        for i, c in enumerate(clouds):
+            c = torch.as_tensor(c)
+            if c.numel() and bool(torch.isfinite(c).all()):
+                extent = float(c.abs().max())
+                if extent > self.max_abs_coordinate:
+                    raise ValueError(
+                        f"cloud {i}: coordinates reach {extent:.3g}, but submaps lie in [-1, 1] "
+                        "(raw metres? normalise the scan first, e.g. with "
+                        "transloc3d.data.preprocess.preprocess_points)"
+                    )
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
         device = self.device

@@ -1,0 +1,1 @@
+"""Evaluation under the PointNetVLAD protocol: recall metrics, descriptors, loop closure."""

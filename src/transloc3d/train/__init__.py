@@ -1,0 +1,1 @@
+"""Training: the paper's recipe (sampler, miner, loss, schedule), checkpoints, DDP."""
