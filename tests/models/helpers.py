@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from transloc3d.sparse import SparseTensor
+from transloc3d.sparse import SparseTensor, collate
 
 #: Small CPU presets: every block present, a fraction of the size. Voxel size 0.05 keeps a few
 #: hundred points in well-connected voxels.
@@ -75,6 +75,29 @@ def randomise_batchnorm(module: torch.nn.Module, seed: int = 0) -> None:
                 m.running_var.copy_(0.5 + torch.rand(n, generator=g, dtype=dtype))
                 m.weight.copy_(1 + 0.2 * torch.randn(n, generator=g, dtype=dtype))
                 m.bias.copy_(0.2 * torch.randn(n, generator=g, dtype=dtype))
+
+
+def calibrate_batchnorm(model: torch.nn.Module, clouds: list[torch.Tensor]) -> None:
+    """Set every BatchNorm's running statistics to those of ``model``'s activations on
+    ``clouds`` (one training-mode pass, cumulative averages), leaving its affine parameters.
+
+    Eval-mode BN then sees activations of about its statistics, as after training. Without it,
+    statistics unrelated to a freshly initialised network's (small) activations can drown their
+    differences: the reference's initialisation leaves TransLoc3D's descriptors of different
+    clouds within 1e-4 of each other under random running statistics.
+    """
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None
+    mode = model.training
+    model.train()
+    with torch.no_grad():
+        model(collate(clouds, model.config.voxel_size)[0])
+    model.train(mode)
+    for m, momentum in zip(norms, momenta, strict=True):
+        m.momentum = momentum
 
 
 def bn_eval(x: torch.Tensor, bn: torch.nn.BatchNorm1d) -> torch.Tensor:

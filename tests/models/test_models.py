@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.models.helpers import TINY, blob_cloud, randomise_batchnorm
+from tests.models.helpers import TINY, blob_cloud, calibrate_batchnorm, randomise_batchnorm
 from transloc3d.models import MinkLoc3D, TransLoc3D, build_model, count_parameters
 from transloc3d.sparse import collate
 
@@ -15,6 +15,9 @@ def _tiny(name: str, **changes):
     torch.manual_seed(0)
     model = build_model({**TINY[name], **changes}).double()
     randomise_batchnorm(model)
+    # Running statistics of the model's own activations (random affine maps stay), so that
+    # eval-mode outputs of different clouds differ as a trained model's do.
+    calibrate_batchnorm(model, [blob_cloud(1000 + s) for s in range(8)])
     return model
 
 

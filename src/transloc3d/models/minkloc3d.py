@@ -52,11 +52,27 @@ class MinkLoc3D(PlaceRecognitionNet):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        # As the reference (ResNetBase): Kaiming-normal with fan_out = out_channels * volume.
+        """Draw every parameter afresh as the reference's training starts.
+
+        The reference (ResNetBase.weight_initialization, MinkowskiEngine 0.5.4, 0.4.3 alike)
+        draws each ``MinkowskiConvolution`` kernel with MinkowskiEngine's Kaiming-normal,
+        fan-out mode, ReLU gain: std = sqrt(2 / fan_out) (:func:`_kaiming_fan_out`). Its
+        transposed convolutions are no ``MinkowskiConvolution``, so they keep the engine's
+        default U(-b, b), b = 1 / sqrt(out_channels * kernel_volume). BN, GeM and ECA keep
+        their own rules.
+        """
         for m in self.modules():
-            if isinstance(m, SparseConv3d):
-                std = math.sqrt(2.0 / (m.out_channels * m.kernel_volume))
-                nn.init.normal_(m.weight, 0.0, std)
+            if isinstance(m, SparseConvTranspose3d):
+                bound = 1.0 / math.sqrt(m.out_channels * m.kernel_volume)
+                nn.init.uniform_(m.weight, -bound, bound)
+                if m.bias is not None:
+                    nn.init.uniform_(m.bias, -bound, bound)
+            elif isinstance(m, SparseConv3d):
+                # ME's kaiming_normal_ touches the kernel only; a bias keeps the default.
+                m.reset_parameters()
+                nn.init.normal_(m.weight, 0.0, math.sqrt(2.0 / _kaiming_fan_out(m)))
+            elif m is not self and hasattr(m, "reset_parameters"):
+                m.reset_parameters()
 
     @property
     def descriptor_size(self) -> int:
@@ -81,3 +97,15 @@ class MinkLoc3D(PlaceRecognitionNet):
         if return_aux:
             return desc, {"local_features": y}
         return desc
+
+
+def _kaiming_fan_out(conv: SparseConv3d) -> int:
+    """The fan-out MinkowskiEngine's ``kaiming_normal_`` reads from the reference's kernel.
+
+    A kernel is stored (kernel_volume, in, out) and its fan-out is ``out * kernel_volume``,
+    except a 1^3 stride-1 kernel: MinkowskiEngine stores it as an (in, out) matrix, and a 2-D
+    tensor counts as a linear layer whose fan-out is its first size, ``in_channels``.
+    """
+    if conv.kernel_volume == 1 and conv.stride == 1:
+        return conv.in_channels
+    return conv.out_channels * conv.kernel_volume

@@ -3,13 +3,15 @@ transformer and NetVLAD with context gating."""
 
 from __future__ import annotations
 
+import math
+
 from torch import nn
 
 from transloc3d.models.base import PlaceRecognitionNet
 from transloc3d.models.config import TransLoc3DConfig
 from transloc3d.modules import AdaptiveReceptiveField, ExternalTransformer, NetVLAD
 from transloc3d.modules.attention import linear_bn_relu
-from transloc3d.sparse import SparseTensor, conv_bn_relu
+from transloc3d.sparse import SparseConv3d, SparseTensor, conv_bn_relu
 
 
 class TransLoc3D(PlaceRecognitionNet):
@@ -47,6 +49,24 @@ class TransLoc3D(PlaceRecognitionNet):
         self.pooling = NetVLAD(
             config.feature_size, config.clusters, config.output_dim, config.gating
         )
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Draw every parameter afresh as the reference's training starts.
+
+        The reference sets no rule for its sparse convolutions, so they start from
+        MinkowskiEngine 0.4.3's default (its pinned version): U(-b, b) with
+        b = 1 / sqrt(in_channels * kernel_volume), 1^3 kernels included. Applied here rather
+        than left to the engine's default so that the model's start does not move with it.
+        The other blocks' own ``reset_parameters`` follow the reference (memory, NetVLAD,
+        gating), or are PyTorch's defaults where the reference uses those (linear layers,
+        ECA's 1-D conv, BN).
+        """
+        for m in self.modules():
+            if isinstance(m, SparseConv3d):
+                _uniform_fan_in(m)
+            elif m is not self and hasattr(m, "reset_parameters"):
+                m.reset_parameters()
 
     @property
     def descriptor_size(self) -> int:
@@ -75,3 +95,12 @@ class TransLoc3D(PlaceRecognitionNet):
 
     def head(self, v):
         return self.pooling.project(v)
+
+
+def _uniform_fan_in(conv: SparseConv3d) -> None:
+    # MinkowskiEngine's default of a forward convolution (a transposed one would count its
+    # output channels instead; TransLoc3D has none).
+    bound = 1.0 / math.sqrt(conv.in_channels * conv.kernel_volume)
+    nn.init.uniform_(conv.weight, -bound, bound)
+    if conv.bias is not None:
+        nn.init.uniform_(conv.bias, -bound, bound)

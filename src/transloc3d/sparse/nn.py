@@ -56,12 +56,17 @@ class SparseConv3d(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        # He-uniform over the fan-in of the whole kernel (gain of ReLU).
-        fan_in = self.in_channels * self.kernel_volume
-        bound = 1.0 / math.sqrt(fan_in)
-        nn.init.uniform_(self.weight, -math.sqrt(6.0) * bound, math.sqrt(6.0) * bound)
+        """Weight and bias ~ U(-b, b), b = 1 / sqrt(:meth:`default_fan`): MinkowskiEngine's
+        default (0.4 and 0.5 alike), which is also the bound of ``torch.nn.Conv3d``'s default.
+        Networks that train from another rule apply it in their own ``reset_parameters``."""
+        bound = 1.0 / math.sqrt(self.default_fan())
+        nn.init.uniform_(self.weight, -bound, bound)
         if self.bias is not None:
             nn.init.uniform_(self.bias, -bound, bound)
+
+    def default_fan(self) -> int:
+        """The fan of the default initialisation: ``in_channels * kernel_volume``."""
+        return self.in_channels * self.kernel_volume
 
     def kernel_offsets(self) -> torch.Tensor:
         """(kernel_volume, 3) integer offsets, in input-voxel units before dilation, in the order
@@ -125,6 +130,11 @@ class SparseConvTranspose3d(SparseConv3d):
         if stride < 2:
             raise ValueError("SparseConvTranspose3d needs stride >= 2")
         super().__init__(in_channels, out_channels, kernel_size, stride, dilation, bias)
+
+    def default_fan(self) -> int:
+        """``out_channels * kernel_volume``: MinkowskiEngine's transposed convolution draws over
+        its output side (``reset_parameters(is_transpose=True)``), as ``nn.ConvTranspose3d``."""
+        return self.out_channels * self.kernel_volume
 
     def forward(
         self, x: SparseTensor, out_coords: SparseTensor | None = None, affine=None
