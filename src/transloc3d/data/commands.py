@@ -42,15 +42,38 @@ def register(subparsers) -> None:
 
     q = subparsers.add_parser(
         "prepare-sequence",
-        help="turn a KITTI / PCD / PLY sequence into benchmark submaps",
+        help="turn a KITTI / PCD / PLY / ROS bag sequence into benchmark submaps",
         description="Cut a LiDAR sequence into submaps in the benchmark format "
-        "(OUT/<dataset>/<run>/<folder>/<timestamp>.bin + positions CSV).",
+        "(OUT/<dataset>/<run>/<folder>/<timestamp>.bin + positions CSV, sequence.json with the "
+        "preprocessing, protocol.json).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=_SEQUENCE_EPILOG,
     )
-    q.add_argument("--format", required=True, choices=("kitti", "pcd", "ply"))
-    q.add_argument("--scans", required=True, type=Path, help="folder of scans (KITTI: velodyne/)")
-    q.add_argument("--poses", required=True, type=Path, help="poses file (KITTI poses.txt)")
-    q.add_argument("--calib", type=Path, help="KITTI calib.txt (Tr: velodyne -> camera)")
-    q.add_argument("--times", type=Path, help="KITTI times.txt (seconds) for the timestamps")
+    q.add_argument("--format", required=True, choices=("kitti", "pcd", "ply", "rosbag"))
+    q.add_argument(
+        "--scans",
+        required=True,
+        type=Path,
+        help="folder of scans (KITTI: velodyne/); rosbag: the bag (ROS 1 .bag, ROS 2 folder)",
+    )
+    q.add_argument("--poses", type=Path, help="poses file (KITTI poses.txt, 4 x 4 or TUM)")
+    q.add_argument("--calib", type=Path, help="KITTI calib.txt (Tr: velodyne -> camera), required")
+    q.add_argument("--times", type=Path, help="scan times in seconds, one a line (KITTI times.txt)")
+    q.add_argument("--topic", help="rosbag: the sensor_msgs/PointCloud2 topic")
+    q.add_argument("--odom-topic", help="rosbag: nav_msgs/Odometry (or PoseStamped) topic")
+    q.add_argument(
+        "--extrinsic",
+        nargs=7,
+        type=float,
+        metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
+        help="the LiDAR's pose in the posed frame (odometry's child frame); default: the same",
+    )
+    q.add_argument(
+        "--pose-tolerance",
+        type=float,
+        default=0.1,
+        help="seconds between a scan and a pose for them to match (default 0.1)",
+    )
     q.add_argument("--out", required=True, type=Path, help="benchmark root to write into")
     q.add_argument("--dataset", default="sequences")
     q.add_argument("--run", required=True, help="run name (one folder per sequence)")
@@ -59,8 +82,31 @@ def register(subparsers) -> None:
     q.add_argument("--single-scan", action="store_true", help="one scan per submap, no windows")
     q.add_argument("--crop", type=float, default=25.0, help="half-size of the horizontal box, m")
     q.add_argument("--ground", type=float, default=0.3, help="ground removal threshold, m")
+    q.add_argument("--ground-cell", type=float, default=2.0, help="ground estimate grid cell, m")
     q.add_argument("--seed", type=int, default=0)
     q.set_defaults(func=_cmd_prepare_sequence)
+
+
+_SEQUENCE_EPILOG = """\
+pose conventions (every pose becomes the LiDAR's pose in a world frame with z up; the first
+scan is then moved to the origin, axes kept; CSV northing = y, easting = x of that frame):
+  kitti   poses.txt: 12 values a line, KITTI camera poses (camera 0 frame: x right, y down,
+          z forward), one per scan in file order. They are not LiDAR poses: --calib is
+          required, and inv(Tr) P Tr gives the LiDAR pose in the first LiDAR's axes.
+  pcd/ply --poses: 12 values a line (3 x 4) or 16 (4 x 4), row-major, one per scan in name
+          order; or TUM (t x y z qx qy qz qw, t in seconds, quaternion x y z w), matched by
+          time when the scan names are timestamps (or --times), else one per scan in order.
+          These are LiDAR poses in a z-up world (--extrinsic if they pose another frame).
+  rosbag  --odom-topic: nav_msgs/Odometry pose.pose (or PoseStamped / PoseWithCovariance-
+          Stamped), the pose of child_frame_id in header.frame_id (z up, as REP 105); or
+          --poses TUM on the bag's clock. Matched to each PointCloud2's header.stamp: inter-
+          polated between the poses before and after within --pose-tolerance, the nearer one
+          when only it is. If child_frame_id is not the cloud's frame_id, --extrinsic is
+          required (0 0 0 0 0 0 1 when they coincide). Motion during a sweep is not corrected.
+scan order: files sort by the number at the end of their name (full2 before full10); names
+that are Unix times (1571647000.123456, 10/13/16/19-digit s/ms/us/ns, <sec>_<9-digit ns>) give
+the scan times; mixed or ambiguous names are refused. NaN and (0, 0, 0) points are dropped.
+"""
 
 
 def _print_table(rows: list[tuple], header: tuple) -> None:
@@ -144,6 +190,7 @@ def _cmd_prepare_sequence(args: argparse.Namespace) -> int:
         single_scan=args.single_scan,
         crop=args.crop,
         ground=args.ground,
+        ground_cell=args.ground_cell,
         seed=args.seed,
     )
     result = prepare_sequence(
@@ -156,6 +203,10 @@ def _cmd_prepare_sequence(args: argparse.Namespace) -> int:
         cfg,
         calib=args.calib,
         times=args.times,
+        topic=args.topic,
+        odom_topic=args.odom_topic,
+        extrinsic=args.extrinsic,
+        pose_tolerance=args.pose_tolerance,
     )
     print(result)
     return 0

@@ -1,14 +1,18 @@
-"""The user's own LiDAR: KITTI odometry and PCD/PLY scans with a poses file, cut into submaps in
-the benchmark format so that databases can be built and evaluated on them.
+"""The user's own LiDAR: KITTI odometry, PCD/PLY scans with a poses file, and ROS 1 / ROS 2 bags,
+cut into submaps in the benchmark format so that databases can be built and evaluated on them.
 
-Frames: scans are moved into the frame of the first scan's sensor (z up for a level-mounted
-LiDAR), and submap positions are that frame's (y, x) as (northing, easting), in metres.
+Frames: every pose becomes the pose of the LiDAR in a world frame with z up; the world is then
+shifted so that the first scan sits at the origin. Submap positions are that frame's (y, x) as
+(northing, easting), in metres. KITTI's poses are camera poses (x right, y down, z forward), so
+they need the calibration: ``inv(Tr) @ P @ Tr`` is the LiDAR's pose in the first LiDAR's axes.
 """
 
 from __future__ import annotations
 
+import json
 import os
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -17,215 +21,59 @@ from transloc3d.data.benchmark import (
     PROTOCOL_FILE,
     DatasetLayout,
     FolderSpec,
+    read_json,
     write_bin,
     write_locations_csv,
+)
+from transloc3d.data.formats import (
+    SCAN_READERS,
+    order_scans,
+    poses_at,
+    quaternion_poses,
+    read_kitti_calib,
+    read_kitti_scan,
+    read_pcd,
+    read_ply,
+    read_poses,
+    read_times,
 )
 from transloc3d.data.preprocess import (
     EmptySubmapError,
     SubmapPreprocess,
     preprocess_with_count,
+    remove_ground,
 )
-from transloc3d.utils.io import atomic_dir
+from transloc3d.utils.io import atomic_dir, atomic_write_text
+
+__all__ = [
+    "POINTS",
+    "SEQUENCE_FILE",
+    "FORMATS",
+    "LoadedSequence",
+    "SequenceConfig",
+    "SequenceResult",
+    "load_sequence",
+    "prepare_sequence",
+    "read_kitti_scan",
+    "read_pcd",
+    "read_ply",
+    "read_sequence_info",
+    "remove_ground",
+    "sequence_layout",
+    "sequence_windows",
+    "window_points",
+]
 
 POINTS = 4096
+SEQUENCE_FILE = "sequence.json"
+FORMATS = ("kitti", "pcd", "ply", "rosbag")
+SYNTHETIC_RATE_HZ = 10  # scan times when nothing gives them (KITTI without times.txt)
 
 
-# --- scan readers ------------------------------------------------------------------------------
-
-
-def read_kitti_scan(path: str | os.PathLike) -> np.ndarray:
-    """A KITTI velodyne scan (float32 x, y, z, reflectance) as (n, 3) float64."""
-    data = Path(path).read_bytes()
-    if len(data) % 16:
-        raise ValueError(f"{path}: {len(data)} bytes is not a whole number of float32 x4 points")
-    return np.frombuffer(data, dtype="<f4").reshape(-1, 4)[:, :3].astype(np.float64)
-
-
-_PCD_TYPES = {
-    ("F", 4): "f4",
-    ("F", 8): "f8",
-    ("I", 1): "i1",
-    ("I", 2): "i2",
-    ("I", 4): "i4",
-    ("U", 1): "u1",
-    ("U", 2): "u2",
-    ("U", 4): "u4",
-    ("I", 8): "i8",
-    ("U", 8): "u8",
-}
-
-
-def read_pcd(path: str | os.PathLike) -> np.ndarray:
-    """x, y, z of a PCD file (DATA ascii or binary) as (n, 3) float64."""
-    path = Path(path)
-    raw = path.read_bytes()
-    header, pos = {}, 0
-    while True:
-        end = raw.find(b"\n", pos)
-        if end < 0:
-            raise ValueError(f"{path}: PCD header has no DATA line")
-        line = raw[pos:end].decode("ascii", "replace").strip()
-        pos = end + 1
-        if not line or line.startswith("#"):
-            continue
-        key, *vals = line.split()
-        header[key.upper()] = vals
-        if key.upper() == "DATA":
-            break
-    try:
-        fields = header["FIELDS"]
-        sizes = [int(s) for s in header["SIZE"]]
-        types = header["TYPE"]
-        counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
-        n = (
-            int(header["POINTS"][0])
-            if "POINTS" in header
-            else int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
-        )
-        kind = header["DATA"][0].lower()
-    except (KeyError, IndexError, ValueError) as exc:
-        raise ValueError(f"{path}: malformed PCD header ({exc})") from exc
-    if not {"x", "y", "z"} <= set(fields):
-        raise ValueError(f"{path}: PCD fields {fields} lack x, y, z")
-    if kind == "ascii":
-        rows = np.loadtxt(raw[pos:].decode().splitlines(), ndmin=2)
-        offsets = np.cumsum([0] + counts)
-        cols = [offsets[fields.index(a)] for a in "xyz"]
-        return rows[:n, cols].astype(np.float64)
-    if kind != "binary":
-        raise ValueError(f"{path}: PCD DATA {kind} is not supported (use ascii or binary)")
-    dtype = np.dtype(
-        [
-            (f, "<" + _PCD_TYPES[(t, s)], (c,))
-            for f, s, t, c in zip(fields, sizes, types, counts, strict=True)
-        ]
-    )
-    if len(raw) - pos < n * dtype.itemsize:
-        raise ValueError(f"{path}: truncated PCD: {n} points need {n * dtype.itemsize} bytes")
-    rec = np.frombuffer(raw, dtype=dtype, count=n, offset=pos)
-    return np.stack([rec[a][:, 0] for a in "xyz"], 1).astype(np.float64)
-
-
-_PLY_TYPES = {
-    "char": "i1",
-    "uchar": "u1",
-    "short": "i2",
-    "ushort": "u2",
-    "int": "i4",
-    "uint": "u4",
-    "float": "f4",
-    "double": "f8",
-    "int8": "i1",
-    "uint8": "u1",
-    "int16": "i2",
-    "uint16": "u2",
-    "int32": "i4",
-    "uint32": "u4",
-    "float32": "f4",
-    "float64": "f8",
-}
-
-
-def read_ply(path: str | os.PathLike) -> np.ndarray:
-    """x, y, z of a PLY file's vertices (ascii or binary, vertex element first) as (n, 3)."""
-    path = Path(path)
-    raw = path.read_bytes()
-    end = raw.find(b"end_header")
-    if not raw.startswith(b"ply") or end < 0:
-        raise ValueError(f"{path}: not a PLY file")
-    body = raw.index(b"\n", end) + 1
-    lines = raw[:end].decode("ascii", "replace").splitlines()
-    fmt, n, props, in_vertex, first = None, 0, [], False, None
-    for line in lines:
-        parts = line.split()
-        if not parts:
-            continue
-        if parts[0] == "format":
-            fmt = parts[1]
-        elif parts[0] == "element":
-            in_vertex = parts[1] == "vertex"
-            first = first or parts[1]
-            if in_vertex:
-                n = int(parts[2])
-        elif parts[0] == "property" and in_vertex:
-            if parts[1] == "list":
-                raise ValueError(f"{path}: list properties on vertices are not supported")
-            props.append((parts[2], _PLY_TYPES[parts[1]]))
-    if first != "vertex" or not {"x", "y", "z"} <= {p for p, _ in props}:
-        raise ValueError(f"{path}: PLY needs a first element 'vertex' with x, y, z")
-    names = [p for p, _ in props]
-    if fmt == "ascii":
-        rows = np.loadtxt(raw[body:].decode().splitlines()[:n], ndmin=2)
-        return rows[:, [names.index(a) for a in "xyz"]].astype(np.float64)
-    order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
-    if order is None:
-        raise ValueError(f"{path}: unknown PLY format {fmt!r}")
-    dtype = np.dtype([(p, order + t) for p, t in props])
-    if len(raw) - body < n * dtype.itemsize:
-        raise ValueError(f"{path}: truncated PLY: {n} vertices need {n * dtype.itemsize} bytes")
-    rec = np.frombuffer(raw, dtype=dtype, count=n, offset=body)
-    return np.stack([rec[a] for a in "xyz"], 1).astype(np.float64)
-
-
-# --- poses -------------------------------------------------------------------------------------
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def read_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
-    """(N, 4, 4) poses and timestamps (seconds, or None): 12 values per line (KITTI 3 x 4),
-    16 (4 x 4) or 8 (TUM: time x y z qx qy qz qw)."""
-    path = Path(path)
-    poses, times = [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        try:
-            v = np.array([float(x) for x in line.replace(",", " ").split()])
-        except ValueError as exc:
-            raise ValueError(f"{path}: line {lineno}: {exc}") from exc
-        m = np.eye(4)
-        if len(v) == 12:
-            m[:3] = v.reshape(3, 4)
-        elif len(v) == 16:
-            m = v.reshape(4, 4)
-        elif len(v) == 8:
-            m[:3, :3], m[:3, 3] = _quat_to_matrix(v[4:]), v[1:4]
-            times.append(v[0])
-        else:
-            raise ValueError(f"{path}: line {lineno}: {len(v)} values (expected 12, 16 or 8)")
-        if not np.isfinite(m).all():
-            raise ValueError(f"{path}: line {lineno}: non-finite pose")
-        poses.append(m)
-    if not poses:
-        raise ValueError(f"{path}: no poses")
-    return np.stack(poses), (np.array(times) if times else None)
-
-
-def read_kitti_calib(path: str | os.PathLike) -> np.ndarray:
-    """The 4 x 4 velodyne-to-camera transform ``Tr`` of a KITTI calib.txt."""
-    for line in Path(path).read_text().splitlines():
-        if line.startswith("Tr:"):
-            m = np.eye(4)
-            m[:3] = np.array([float(x) for x in line.split()[1:13]]).reshape(3, 4)
-            return m
-    raise ValueError(f"{path}: no 'Tr:' line (velodyne to camera)")
-
-
-# --- submaps -----------------------------------------------------------------------------------
-
-
-@dataclass
+@dataclass(frozen=True)
 class SequenceConfig:
+    """How a sequence is cut into submaps (window, spacing) and how each is preprocessed."""
+
     window: float = 20.0  # metres of trajectory accumulated per submap
     spacing: float = 10.0  # metres between submap centres
     single_scan: bool = False  # one scan per submap (every `spacing` metres) instead of windows
@@ -234,15 +82,322 @@ class SequenceConfig:
     ground_cell: float = 2.0
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if not (self.window > 0 and self.spacing > 0):
+            raise ValueError(
+                f"window ({self.window}) and spacing ({self.spacing}) must be positive metres"
+            )
+        self.preprocess()  # validates crop, ground, ground_cell and seed
+
     def preprocess(self) -> SubmapPreprocess:
         """The per-submap parameters, as the recogniser applies them to a query."""
         return SubmapPreprocess(self.crop, self.ground, self.ground_cell, POINTS, self.seed)
 
+    def to_dict(self) -> dict:
+        """What sequence.json records: the cutting and the preprocessing."""
+        return {
+            "window": self.window,
+            "spacing": self.spacing,
+            "single_scan": self.single_scan,
+            "preprocess": self.preprocess().to_dict(),
+        }
+
+
+# --- loading -----------------------------------------------------------------------------------
+
+
+@dataclass
+class LoadedSequence:
+    """Scans in time order with their LiDAR poses in the dataset frame (z up, first scan at the
+    origin), unique integer timestamps in microseconds, and a reader of scan i (sensor frame)."""
+
+    labels: list[str]
+    mats: np.ndarray  # (N, 4, 4)
+    stamps_us: np.ndarray  # (N,) int64, increasing
+    read: Callable[[int], np.ndarray]
+    info: dict = field(default_factory=dict)  # provenance, recorded in sequence.json
+    notes: list[str] = field(default_factory=list)  # what the user should know (dropped scans)
+    close: Callable[[], None] = lambda: None
+
+
+def _extrinsic_matrix(extrinsic) -> np.ndarray:
+    v = np.asarray(extrinsic, dtype=np.float64).ravel()
+    if v.shape != (7,) or not np.isfinite(v).all() or not np.linalg.norm(v[3:]) > 0:
+        raise ValueError(
+            f"--extrinsic: expected 7 finite numbers x y z qx qy qz qw, got {list(extrinsic)}"
+        )
+    return quaternion_poses(v[None, :3], v[None, 3:])[0]
+
+
+def _match_by_time(pose_ns, pose_mats, scan_ns, tol_s: float, where: str, labels: list[str]):
+    """Indices of the scans kept and their poses; leading and trailing scans outside the poses'
+    time span are dropped (a note says how many); a scan inside it without a pose is an error."""
+    if not tol_s >= 0:
+        raise ValueError(f"--pose-tolerance: {tol_s} is not a non-negative number of seconds")
+    match = poses_at(pose_ns, pose_mats, scan_ns, int(round(tol_s * 1e9)))
+    if not match.ok.any():
+        raise ValueError(
+            f"{where}: no scan has a pose within {tol_s:g} s (scans {scan_ns.min()}..."
+            f"{scan_ns.max()} ns, poses {pose_ns.min()}..{pose_ns.max()} ns): are both on the "
+            "same clock?"
+        )
+    first, last = np.flatnonzero(match.ok)[[0, -1]]
+    inner = np.flatnonzero(~match.ok[first : last + 1]) + first
+    if len(inner):
+        shown = ", ".join(f"{labels[i]} ({match.gap_ns[i] / 1e9:.3f} s)" for i in inner[:3])
+        raise ValueError(
+            f"{where}: {len(inner)} scans between posed ones have no pose within {tol_s:g} s "
+            f"(nearest pose in brackets): {shown}{' ...' if len(inner) > 3 else ''}; the poses "
+            "have a gap: raise --pose-tolerance to interpolate across it"
+        )
+    notes = []
+    if first or last < len(scan_ns) - 1:
+        notes.append(
+            f"dropped {first} scans before the first pose and {len(scan_ns) - 1 - last} after "
+            f"the last (no pose within {tol_s:g} s)"
+        )
+    keep = np.arange(first, last + 1)
+    return keep, match.mats[keep], notes
+
+
+def _check_ground_frame(mats: np.ndarray, where: str) -> None:
+    """Refuse trajectories whose world frame is not z up (camera poses: y down, z forward). A
+    ground robot moves in a plane with z as its normal; a straight drive has no plane, so there
+    it must not climb more than it travels."""
+    xyz = mats[:, :3, 3]
+    hint = (
+        "poses must be LiDAR poses in a world frame with z up (camera poses, z forward, are not: "
+        "for KITTI use --format kitti with --calib)"
+    )
+    spread, axes = np.linalg.eigh(np.cov(xyz.T) if len(xyz) > 2 else np.zeros((3, 3)))
+    thin, mid = np.sqrt(np.maximum(spread[:2], 0))
+    if mid > 1.0 and thin < 0.25 * mid:  # planar: its normal must be within 45 degrees of z
+        normal = axes[:, 0]
+        tilt = np.degrees(np.arccos(min(1.0, abs(normal[2]))))
+        if tilt > 45:
+            raise ValueError(
+                f"{where}: the trajectory lies in a plane tilted {tilt:.0f} degrees from the x-y "
+                f"plane (normal {np.round(normal, 2).tolist()}); {hint}"
+            )
+    d = np.diff(xyz, axis=0)
+    horizontal = np.linalg.norm(d[:, :2], axis=1).sum()
+    vertical = np.abs(d[:, 2]).sum()
+    if vertical > max(horizontal, 1.0):
+        raise ValueError(
+            f"{where}: the poses move {vertical:.1f} m along z but only {horizontal:.1f} m in "
+            f"x-y; {hint}"
+        )
+
+
+def _file_sequence(fmt, scans: Path, poses, calib, times, extrinsic, tol_s):
+    ext, reader = SCAN_READERS[fmt]
+    if not scans.is_dir():
+        raise FileNotFoundError(f"{scans}: scan folder not found")
+    files = [p for p in scans.iterdir() if p.suffix.lower() == ext and p.is_file()]
+    if not files:
+        raise FileNotFoundError(f"{scans}: no {ext} scans")
+    names = order_scans(files, scans)
+    files = names.files
+    labels = [f.name for f in files]
+    scan_ns = names.times_ns
+    if times is not None:
+        scan_ns = read_times(times)
+        if len(scan_ns) != len(files):
+            raise ValueError(f"{times}: {len(scan_ns)} times for {len(files)} scans in {scans}")
+    if poses is None:
+        raise ValueError(f"--format {fmt} needs --poses")
+    pf = read_poses(poses)
+    info = {"scan_names": names.kind, "pose_layout": pf.layout}
+    if fmt == "kitti":
+        if pf.layout != "kitti":
+            raise ValueError(f"{poses}: --format kitti expects KITTI poses.txt (12 values a line)")
+        if calib is None:
+            raise ValueError(
+                f"{poses}: KITTI poses are camera poses (x right, y down, z forward), not LiDAR "
+                "poses: pass the sequence's calibration, --calib <sequence>/calib.txt (its 'Tr:' "
+                "line maps velodyne to camera)"
+            )
+        if extrinsic is not None:
+            raise ValueError("--extrinsic does not apply to --format kitti (--calib gives it)")
+        tr = read_kitti_calib(calib)
+        mats = np.linalg.inv(tr) @ pf.mats @ tr
+    else:
+        if calib is not None:
+            raise ValueError(f"--calib is for --format kitti; for {fmt} use --extrinsic")
+        mats = pf.mats
+    keep = np.arange(len(files))
+    notes: list[str] = []
+    if pf.times_ns is not None and scan_ns is not None:
+        keep, mats, notes = _match_by_time(pf.times_ns, mats, scan_ns, tol_s, str(poses), labels)
+        info["pairing"] = "timestamp"
+    elif len(pf.mats) != len(files):
+        how = "" if pf.times_ns is None else " (name the scans by timestamp to match by time)"
+        raise ValueError(f"{poses}: {len(pf.mats)} poses for {len(files)} scans in {scans}{how}")
+    else:
+        info["pairing"] = "order"
+    if scan_ns is None:
+        scan_ns = pf.times_ns
+    if scan_ns is None:
+        scan_ns = np.arange(len(files), dtype=np.int64) * (10**9 // SYNTHETIC_RATE_HZ)
+        notes.append(
+            f"no scan times (names are indices, no --times): {SYNTHETIC_RATE_HZ} Hz assumed"
+        )
+    if extrinsic is not None:
+        mats = mats @ _extrinsic_matrix(extrinsic)
+    files = [files[i] for i in keep]
+    return LoadedSequence(
+        [labels[i] for i in keep],
+        mats,
+        np.asarray(scan_ns, np.int64)[keep],
+        lambda i: reader(files[i]),
+        info,
+        notes,
+    )
+
+
+def _bag_sequence(bag: Path, poses, times, topic, odom_topic, extrinsic, tol_s):
+    from transloc3d.data.rosbag import BagScans, read_bag_poses
+
+    if topic is None:
+        raise ValueError("--format rosbag needs --topic (the sensor_msgs/PointCloud2 topic)")
+    if (poses is None) == (odom_topic is None):
+        raise ValueError("--format rosbag needs exactly one of --odom-topic and --poses (TUM)")
+    if times is not None:
+        raise ValueError("--times does not apply to --format rosbag (the scans' stamps are used)")
+    info: dict = {"topic": topic}
+    if odom_topic is not None:
+        pose_ns, pose_mats, frame, child = read_bag_poses(bag, odom_topic)
+        info.update(odom_topic=odom_topic, odom_frame=frame, odom_child_frame=child)
+        where = f"{bag}:{odom_topic}"
+    else:
+        pf = read_poses(poses)
+        if pf.times_ns is None:
+            raise ValueError(f"{poses}: poses for a bag need times: use TUM (t x y z qx qy qz qw)")
+        pose_ns, pose_mats, child, where = pf.times_ns, pf.mats, "", str(poses)
+        info["pose_layout"] = pf.layout
+    scans = BagScans.open(bag, topic)
+    try:
+        info["frame_id"] = scans.frame_id
+        if extrinsic is None and child and scans.frame_id and child != scans.frame_id:
+            raise ValueError(
+                f"{bag}: {odom_topic} gives poses of {child!r}, the scans are in "
+                f"{scans.frame_id!r}: pass the pose of {scans.frame_id!r} in {child!r} as "
+                "--extrinsic x y z qx qy qz qw (0 0 0 0 0 0 1 if they are the same frame)"
+            )
+        labels = [scans.label(i) for i in range(len(scans.times_ns))]
+        keep, mats, notes = _match_by_time(pose_ns, pose_mats, scans.times_ns, tol_s, where, labels)
+    except BaseException:
+        scans.close()
+        raise
+    if extrinsic is not None:
+        mats = mats @ _extrinsic_matrix(extrinsic)
+    info["pairing"] = "timestamp"
+    return LoadedSequence(
+        [labels[i] for i in keep],
+        mats,
+        scans.times_ns[keep],
+        lambda i: scans.read(int(keep[i])),
+        info,
+        notes,
+        scans.close,
+    )
+
+
+def load_sequence(
+    fmt: str,
+    scans: str | os.PathLike,
+    poses: str | os.PathLike | None = None,
+    calib: str | os.PathLike | None = None,
+    times: str | os.PathLike | None = None,
+    *,
+    topic: str | None = None,
+    odom_topic: str | None = None,
+    extrinsic=None,
+    pose_tolerance: float = 0.1,
+) -> LoadedSequence:
+    """Scans, their LiDAR poses and timestamps; ``close()`` it when done (bags stay open).
+
+    Scans of a folder are ordered by the number in their names; when both the scans (names or
+    ``times``) and the poses (TUM) have times they are matched by time, else one pose per scan in
+    order. ``extrinsic`` (x y z qx qy qz qw): the LiDAR's pose in the posed frame (odometry's
+    child frame), applied to every pose; KITTI uses ``calib`` instead."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown sequence format {fmt!r} ({', '.join(FORMATS)})")
+    scans = Path(scans)
+    if fmt == "rosbag":
+        seq = _bag_sequence(scans, poses, times, topic, odom_topic, extrinsic, pose_tolerance)
+    else:
+        if topic is not None or odom_topic is not None:
+            raise ValueError("--topic and --odom-topic are for --format rosbag")
+        seq = _file_sequence(fmt, scans, poses, calib, times, extrinsic, pose_tolerance)
+    try:
+        seq.info.update(format=fmt, scans=str(scans), poses=None if poses is None else str(poses))
+        if calib is not None:
+            seq.info["calib"] = str(calib)
+        if extrinsic is not None:
+            seq.info["extrinsic"] = [float(x) for x in extrinsic]
+        if (seq.stamps_us < 0).any():
+            raise ValueError(f"{scans}: negative scan times")
+        us = (seq.stamps_us + 500) // 1000  # ns -> us
+        dup = np.flatnonzero(np.diff(us) <= 0)
+        if len(dup):
+            a, b = seq.labels[dup[0]], seq.labels[dup[0] + 1]
+            raise ValueError(
+                f"{scans}: {b} is not later than {a} ({us[dup[0] + 1]} <= {us[dup[0]]} us): scan "
+                "times must increase (and differ by at least a microsecond)"
+            )
+        seq.stamps_us = us
+        seq.mats = seq.mats.copy()
+        seq.mats[:, :3, 3] -= seq.mats[0, :3, 3]  # the first scan at the origin, axes kept
+        _check_ground_frame(seq.mats, str(poses if poses is not None else scans))
+    except BaseException:
+        seq.close()
+        raise
+    return seq
+
+
+# --- submaps -----------------------------------------------------------------------------------
+
 
 def sequence_layout(dataset: str, cfg: SequenceConfig) -> DatasetLayout:
+    """The folder and CSV names of a dataset cut with ``cfg``."""
     tag = f"{cfg.window:g}m_{cfg.spacing:g}" if not cfg.single_scan else f"scan_{cfg.spacing:g}"
     spec = FolderSpec(f"pointcloud_{tag}", f"pointcloud_locations_{tag}.csv")
     return DatasetLayout(dataset, spec, spec)
+
+
+def sequence_windows(mats: np.ndarray, cfg: SequenceConfig) -> list[tuple[int, list[int]]]:
+    """(centre scan, scans) of each submap, by distance travelled in x-y; no scan is the centre
+    of two submaps (so no timestamp repeats, however fine the spacing)."""
+    xy = mats[:, :2, 3]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    eps = 1e-6  # metres; keeps scans exactly `spacing` apart from missing a step to rounding
+    out: list[tuple[int, list[int]]] = []
+    if cfg.single_scan:
+        last = -np.inf
+        for k, a in enumerate(arc):
+            if a >= last + cfg.spacing - eps:
+                out.append((k, [k]))
+                last = a
+        return out
+    for c in np.arange(cfg.window / 2, arc[-1] - cfg.window / 2 + eps, cfg.spacing):
+        k = int(np.clip(np.searchsorted(arc, c - eps), 0, len(arc) - 1))
+        if out and out[-1][0] == k:
+            continue  # scans farther apart than the spacing: this step has no scan of its own
+        lo, hi = np.searchsorted(arc, [c - cfg.window / 2 - eps, c + cfg.window / 2 - eps])
+        out.append((k, list(range(lo, max(hi, lo + 1)))))
+    return out
+
+
+def window_points(seq: LoadedSequence, scans: list[int], cache: dict) -> np.ndarray:
+    """The scans of one submap in the dataset frame, before preprocessing."""
+    parts = []
+    for s in scans:
+        if s not in cache:
+            p = seq.read(s)
+            cache[s] = p @ seq.mats[s][:3, :3].T + seq.mats[s][:3, 3]
+        parts.append(cache[s])
+    return np.concatenate(parts)
 
 
 @dataclass
@@ -251,118 +406,129 @@ class SequenceResult:
     submaps: int
     scans: int
     padded: int
+    empty: int = 0
+    notes: list[str] = field(default_factory=list)
 
     def __str__(self) -> str:
-        return (
+        lines = [
             f"wrote {self.submaps} submaps from {self.scans} scans to {self.path} "
-            f"({self.padded} padded to 4096 by resampling)"
+            f"({self.padded} padded to {POINTS} by resampling"
+            + (
+                f", {self.empty} empty after cropping and ground removal, skipped"
+                if self.empty
+                else ""
+            )
+            + ")"
+        ]
+        return "\n".join(lines + [f"note: {n}" for n in self.notes])
+
+
+def read_sequence_info(dataset_dir: str | os.PathLike) -> dict:
+    """A prepared dataset's sequence.json: ``config`` (window, spacing, single_scan,
+    ``preprocess``) and ``runs``; ``SubmapPreprocess.from_dict(info['config']['preprocess'])``
+    prepares queries the same way."""
+    path = Path(dataset_dir) / SEQUENCE_FILE
+    doc = read_json(path)
+    if doc.get("format") != "transloc3d.sequence" or doc.get("version") != 1:
+        raise ValueError(f"{path}: not a transloc3d sequence file (format/version)")
+    for key in ("config", "runs"):
+        if not isinstance(doc.get(key), dict):
+            raise ValueError(f"{path}: missing or malformed {key!r}")
+    SubmapPreprocess.from_dict(doc["config"].get("preprocess", {}))
+    return doc
+
+
+def _check_dataset(out: Path, dataset: str, cfg: SequenceConfig, layout: DatasetLayout) -> dict:
+    """The dataset's sequence.json (or a new one); refuses to mix cuts or preprocessing."""
+    from transloc3d.data.protocol import dataset_protocol
+
+    ds = out / dataset
+    if (ds / PROTOCOL_FILE).is_file():
+        existing = dataset_protocol(out, dataset)
+        if existing.layout != layout:
+            raise ValueError(
+                f"{ds / PROTOCOL_FILE}: its runs use {existing.layout.test.folder}, this one "
+                f"would use {layout.test.folder}: use the same window and spacing"
+            )
+        if not (ds / SEQUENCE_FILE).is_file():
+            raise ValueError(
+                f"{ds}: has runs but no {SEQUENCE_FILE}, so their preprocessing is unknown: "
+                "prepare them again, or use another --dataset"
+            )
+    if not (ds / SEQUENCE_FILE).is_file():
+        return {"format": "transloc3d.sequence", "version": 1, "config": cfg.to_dict(), "runs": {}}
+    doc = read_sequence_info(ds)
+    if doc["config"] != cfg.to_dict():
+        old, new = doc["config"], cfg.to_dict()
+        diff = {k: (old.get(k), new[k]) for k in new if old.get(k) != new[k]}
+        raise ValueError(
+            f"{ds / SEQUENCE_FILE}: its runs were prepared with other settings {diff} "
+            "(existing, this run): every run of a dataset must be prepared alike"
         )
-
-
-def load_sequence(fmt: str, scans: Path, poses: Path, calib: Path | None, times: Path | None):
-    """Scan files, sensor poses in the first sensor's frame (N, 4, 4), timestamps (us) and the
-    reader for one scan."""
-    scans, poses = Path(scans), Path(poses)
-    ext = {"kitti": ".bin", "pcd": ".pcd", "ply": ".ply"}.get(fmt)
-    if ext is None:
-        raise ValueError(f"unknown sequence format {fmt!r} (kitti, pcd, ply)")
-    if not scans.is_dir():
-        raise FileNotFoundError(f"{scans}: scan folder not found")
-    files = sorted(p for p in scans.iterdir() if p.suffix == ext)
-    if not files:
-        raise FileNotFoundError(f"{scans}: no {ext} scans")
-    mats, stamps = read_poses(poses)
-    if len(mats) != len(files):
-        raise ValueError(f"{poses}: {len(mats)} poses for {len(files)} scans in {scans}")
-    if calib is not None:
-        mats = mats @ read_kitti_calib(calib)  # camera poses -> velodyne poses
-    mats = np.linalg.inv(mats[0]) @ mats
-    if times is not None:
-        stamps = np.loadtxt(times, ndmin=1)
-        if len(stamps) != len(files):
-            raise ValueError(f"{times}: {len(stamps)} times for {len(files)} scans")
-    if stamps is None:
-        stamps = np.arange(len(files)) * 0.1  # 10 Hz
-    reader = {"kitti": read_kitti_scan, "pcd": read_pcd, "ply": read_ply}[fmt]
-    return files, mats, np.round(np.asarray(stamps) * 1e6).astype(np.int64), reader
-
-
-def sequence_windows(mats: np.ndarray, cfg: SequenceConfig) -> list[tuple[int, list[int]]]:
-    """(centre scan, scans) of each submap, by distance travelled."""
-    xy = mats[:, :2, 3]
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    out = []
-    if cfg.single_scan:
-        for c in np.arange(0.0, arc[-1] + 1e-9, cfg.spacing):
-            k = int(np.searchsorted(arc, c))
-            out.append((k, [k]))
-        return out
-    for c in np.arange(cfg.window / 2, arc[-1] - cfg.window / 2 + 1e-9, cfg.spacing):
-        k = int(np.clip(np.searchsorted(arc, c), 0, len(arc) - 1))
-        lo, hi = np.searchsorted(arc, [c - cfg.window / 2, c + cfg.window / 2], side="left")
-        out.append((k, list(range(lo, max(hi, lo + 1)))))
-    return out
-
-
-def window_points(files, mats, reader, scans: list[int], cache: dict) -> np.ndarray:
-    """The scans of one submap in the first sensor's frame, before preprocessing."""
-    parts = []
-    for s in scans:
-        if s not in cache:
-            p = reader(files[s])
-            cache[s] = p @ mats[s][:3, :3].T + mats[s][:3, 3]
-        parts.append(cache[s])
-    return np.concatenate(parts)
+    return doc
 
 
 def prepare_sequence(
     fmt: str,
     scans: str | os.PathLike,
-    poses: str | os.PathLike,
+    poses: str | os.PathLike | None,
     out: str | os.PathLike,
     dataset: str,
     run: str,
     cfg: SequenceConfig | None = None,
     calib: str | os.PathLike | None = None,
     times: str | os.PathLike | None = None,
+    **load_options,
 ) -> SequenceResult:
-    """Write out/<dataset>/<run>/<folder>/<timestamp>.bin and its CSV, and a protocol.json whose
-    test set has every run of the dataset as database and queries (the whole area)."""
-    from transloc3d.data.protocol import dataset_protocol, write_protocol_file
+    """Write out/<dataset>/<run>/<folder>/<timestamp>.bin and its CSV, sequence.json (the cut and
+    preprocessing parameters, per-run provenance) and a protocol.json whose test set has every
+    run of the dataset as database and queries (the whole area). ``load_options``: topic,
+    odom_topic, extrinsic, pose_tolerance (see ``load_sequence``)."""
+    from transloc3d.data.protocol import write_protocol_file
 
     cfg = cfg or SequenceConfig()
-    files, mats, stamps, reader = load_sequence(fmt, scans, poses, calib, times)
+    if not run or run.startswith(".") or Path(run).name != run:
+        raise ValueError(f"--run: {run!r} is not a folder name")
     layout = sequence_layout(dataset, cfg)
     out = Path(out)
-    existing = dataset_protocol(out, dataset) if (out / dataset / PROTOCOL_FILE).is_file() else None
-    if existing is not None and existing.layout != layout:
-        raise ValueError(
-            f"{out / dataset / PROTOCOL_FILE}: its runs use {existing.layout.test.folder}, "
-            f"this one would use {layout.test.folder}: use the same window and spacing"
-        )
+    doc = _check_dataset(out, dataset, cfg, layout)
     pre = cfg.preprocess()
-    rng = np.random.default_rng(pre.seed)
-    cache: dict[int, np.ndarray] = {}
-    padded = 0
-    windows = sequence_windows(mats, cfg)
-    if not windows:
-        raise ValueError(f"{poses}: the trajectory is shorter than one {cfg.window} m window")
-    with atomic_dir(out / dataset / run) as tmp:
-        names, positions = [], []
-        for centre, idx in windows:
-            pts = window_points(files, mats, reader, idx, cache)
-            for s in [s for s in cache if s < idx[0]]:
-                del cache[s]  # windows move forward: earlier scans are not needed again
-            try:
-                cloud, kept = preprocess_with_count(pts, pre, mats[centre][:2, 3], rng)
-            except EmptySubmapError:
-                continue
-            padded += kept < POINTS
-            write_bin(tmp / layout.test.folder / f"{stamps[centre]}.bin", cloud)
-            names.append(str(stamps[centre]))
-            x, y = mats[centre][:2, 3]
-            positions.append((y, x))
-        write_locations_csv(tmp / layout.test.csv, names, np.array(positions).reshape(-1, 2))
+    seq = load_sequence(fmt, scans, poses, calib, times, **load_options)
+    try:
+        windows = sequence_windows(seq.mats, cfg)
+        if not windows:
+            raise ValueError(
+                f"{poses or scans}: the trajectory is shorter than one {cfg.window:g} m window"
+            )
+        rng = np.random.default_rng(pre.seed)
+        cache: dict[int, np.ndarray] = {}
+        padded = empty = 0
+        with atomic_dir(out / dataset / run) as tmp:
+            names, positions = [], []
+            for centre, idx in windows:
+                pts = window_points(seq, idx, cache)
+                for s in [s for s in cache if s < idx[0]]:
+                    del cache[s]  # windows move forward: earlier scans are not needed again
+                try:
+                    cloud, kept = preprocess_with_count(pts, pre, seq.mats[centre][:2, 3], rng)
+                except EmptySubmapError:
+                    empty += 1
+                    continue
+                padded += kept < POINTS
+                write_bin(tmp / layout.test.folder / f"{seq.stamps_us[centre]}.bin", cloud)
+                names.append(str(seq.stamps_us[centre]))
+                x, y = seq.mats[centre][:2, 3]
+                positions.append((y, x))
+            if not names:
+                raise ValueError(
+                    f"{scans}: every submap is empty after cropping to +-{cfg.crop:g} m and "
+                    "removing the ground"
+                )
+            write_locations_csv(tmp / layout.test.csv, names, np.array(positions).reshape(-1, 2))
+    finally:
+        seq.close()
+    doc["runs"][run] = {**seq.info, "scans_used": len(seq.labels), "submaps": len(names)}
+    atomic_write_text(out / dataset / SEQUENCE_FILE, json.dumps(doc, indent=2) + "\n")
     runs = sorted(p.name for p in (out / dataset).iterdir() if p.is_dir() and p.name[0] != ".")
     write_protocol_file(
         out / dataset / PROTOCOL_FILE,
@@ -371,4 +537,6 @@ def prepare_sequence(
         [],
         [{"name": dataset, "runs": runs, "whole_area": True, "neighbour_radius": 25.0}],
     )
-    return SequenceResult(out / dataset / run, len(names), len(files), padded)
+    return SequenceResult(
+        out / dataset / run, len(names), len(seq.labels), padded, empty, seq.notes
+    )
