@@ -6,14 +6,13 @@ Layout (SPEC §4)::
     <root>/<dataset>/<run>/<csv>                          columns timestamp,northing,easting
 
 The Oxford and in-house layouts are built in; any other dataset folder (the synthetic city, a
-user's own sequences) describes itself in ``<root>/<dataset>/protocol.json`` (see ``protocol``).
-Every problem found is reported with the file it concerns.
+user's own sequences) describes itself in ``<root>/<dataset>/protocol.json`` (see ``layout``,
+whose names this module re-exports). Every problem found is reported with the file it concerns.
 """
 
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -21,12 +20,24 @@ from pathlib import Path
 
 import numpy as np
 
+# Everything of the layout module that callers import from here, where it used to live.
+from transloc3d.data.layout import (  # noqa: F401
+    BUILTIN_LAYOUTS,
+    DATASET_ALIASES,
+    INHOUSE_LAYOUT,
+    OXFORD_LAYOUT,
+    PROTOCOL_FILE,
+    DatasetLayout,
+    FolderSpec,
+    canonical_dataset,
+    dataset_layout,
+    read_json,
+)
 from transloc3d.utils.io import atomic_path
 
 POINTS_PER_SUBMAP = 4096
 BIN_BYTES = POINTS_PER_SUBMAP * 3 * 8
 CSV_COLUMNS = ("timestamp", "northing", "easting")
-PROTOCOL_FILE = "protocol.json"
 # Problems listed in one error message; the count of the rest is given.
 MAX_LISTED_PROBLEMS = 20
 
@@ -42,58 +53,6 @@ class BenchmarkError(ValueError):
         if more:
             text += f"\n  ... and {more} more"
         super().__init__(text)
-
-
-@dataclass(frozen=True)
-class FolderSpec:
-    """One submap folder of a run and the CSV that lists it."""
-
-    folder: str
-    csv: str
-
-
-@dataclass(frozen=True)
-class DatasetLayout:
-    """Where a dataset's runs keep their training and test submaps."""
-
-    name: str
-    train: FolderSpec
-    test: FolderSpec
-
-
-OXFORD_LAYOUT = DatasetLayout(
-    "oxford",
-    FolderSpec("pointcloud_20m_10overlap", "pointcloud_locations_20m_10overlap.csv"),
-    FolderSpec("pointcloud_20m", "pointcloud_locations_20m.csv"),
-)
-INHOUSE_LAYOUT = DatasetLayout(
-    "inhouse_datasets",
-    FolderSpec("pointcloud_25m_10", "pointcloud_centroids_10.csv"),
-    FolderSpec("pointcloud_25m_25", "pointcloud_centroids_25.csv"),
-)
-BUILTIN_LAYOUTS = {"oxford": OXFORD_LAYOUT, "inhouse_datasets": INHOUSE_LAYOUT}
-DATASET_ALIASES = {"inhouse": "inhouse_datasets"}
-
-
-def canonical_dataset(name: str) -> str:
-    """The dataset's folder name (``inhouse`` is accepted for ``inhouse_datasets``)."""
-    return DATASET_ALIASES.get(name, name)
-
-
-def dataset_layout(root: str | os.PathLike, dataset: str) -> DatasetLayout:
-    """The layout of ``root/dataset``: from its protocol.json if present, else a built-in one."""
-    dataset = canonical_dataset(dataset)
-    proto = Path(root) / dataset / PROTOCOL_FILE
-    if proto.is_file():
-        from transloc3d.data.protocol import load_protocol_file
-
-        return load_protocol_file(proto).layout
-    if dataset in BUILTIN_LAYOUTS:
-        return BUILTIN_LAYOUTS[dataset]
-    raise FileNotFoundError(
-        f"{proto}: no protocol file, and {dataset!r} is not a built-in dataset "
-        f"({', '.join(BUILTIN_LAYOUTS)})"
-    )
 
 
 @dataclass(frozen=True)
@@ -327,14 +286,3 @@ def write_locations_csv(path: str | os.PathLike, timestamps, positions: np.ndarr
         lines.append(f"{ts},{float(n)!r},{float(e)!r}")
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
-
-
-def read_json(path: Path) -> dict:
-    """Read a JSON object; a malformed file raises ValueError naming it."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: invalid JSON: {exc}") from exc
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object")
-    return data

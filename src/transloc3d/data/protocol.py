@@ -10,6 +10,8 @@ Distances are planar (northing, easting) in metres. Boundaries, as in SPEC §3-4
 Results are cached as .npz files (no pickle) under a key hashed from GENERATOR_VERSION, every
 parameter and the bytes of every CSV read, so a changed parameter, CSV or generator never reuses a
 stale cache. The classic PointNetVLAD pickles are also written for comparison with other code.
+A dataset's own protocol.json is read and written by ``layout``, whose names this module
+re-exports.
 """
 
 from __future__ import annotations
@@ -25,44 +27,33 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from transloc3d.data.benchmark import (
+from transloc3d.data.benchmark import Benchmark, load_benchmark
+
+# The protocol-file names callers import from here, where they used to live (and the benchmark
+# names they found here through this module's imports).
+from transloc3d.data.layout import (  # noqa: F401
+    ALL_BUT_LAST,
     PROTOCOL_FILE,
-    Benchmark,
     DatasetLayout,
+    DatasetProtocol,
     FolderSpec,
+    Region,
+    RunSpec,
+    TestSetting,
+    TrainingSetting,
+    TrainingSource,
     canonical_dataset,
-    load_benchmark,
+    dataset_protocol,
+    in_regions,
+    load_protocol_file,
     read_json,
+    write_protocol_file,
 )
-from transloc3d.utils.io import atomic_path, atomic_write_text
+from transloc3d.utils.io import atomic_path
 
 # Bump whenever tuple or test-set generation changes in a way that alters its output.
 GENERATOR_VERSION = "1"
-ALL_BUT_LAST = "all_but_last"
 CACHE_DIRNAME = ".transloc3d_cache"
-
-
-@dataclass(frozen=True)
-class Region:
-    """A square test region: strictly within half_width of the centre on both axes."""
-
-    northing: float
-    easting: float
-    half_width: float = 150.0
-
-    def contains(self, positions: np.ndarray) -> np.ndarray:
-        p = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
-        return (np.abs(p[:, 0] - self.northing) < self.half_width) & (
-            np.abs(p[:, 1] - self.easting) < self.half_width
-        )
-
-
-def in_regions(positions: np.ndarray, regions: tuple[Region, ...]) -> np.ndarray:
-    """Boolean mask: which positions lie inside any of the regions."""
-    mask = np.zeros(len(positions), dtype=bool)
-    for r in regions:
-        mask |= r.contains(positions)
-    return mask
 
 
 OXFORD_REGIONS = (
@@ -82,39 +73,6 @@ RESIDENTIAL_REGIONS = (
     Region(361368.907155, 145209.663042),
 )
 ALL_REGIONS = OXFORD_REGIONS + UNIVERSITY_REGIONS + RESIDENTIAL_REGIONS
-
-# A run list: ALL_BUT_LAST, indices into the sorted runs, or run names.
-RunSpec = str | tuple[int, ...] | tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class TrainingSource:
-    dataset: str
-    runs: RunSpec
-    excluded_regions: tuple[Region, ...]
-
-
-@dataclass(frozen=True)
-class TrainingSetting:
-    """How training tuples are generated; ``name`` names the classic pickle."""
-
-    name: str
-    sources: tuple[TrainingSource, ...]
-    positive_radius: float = 10.0
-    non_negative_radius: float = 50.0
-
-
-@dataclass(frozen=True)
-class TestSetting:
-    """One evaluation set: each run is a database and a query set (its submaps in the regions)."""
-
-    name: str
-    dataset: str
-    runs: RunSpec
-    regions: tuple[Region, ...]
-    whole_area: bool = False
-    neighbour_radius: float = 25.0
-
 
 OXFORD_TEST_RUNS = (5, 6, 7, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 22, 24, 31, 32, 33, 38)
 OXFORD_TEST_RUNS = OXFORD_TEST_RUNS + (39, 43, 44)
@@ -141,106 +99,6 @@ RESIDENTIAL_TEST = TestSetting(
 BUSINESS_TEST = TestSetting("business", "inhouse_datasets", tuple(range(0, 5)), (), True)
 BUILTIN_TRAINING = {"baseline": BASELINE, "refine": REFINE}
 BUILTIN_TESTS = {t.name: t for t in (OXFORD_TEST, UNIVERSITY_TEST, RESIDENTIAL_TEST, BUSINESS_TEST)}
-
-
-@dataclass(frozen=True)
-class DatasetProtocol:
-    """A self-described dataset (protocol.json): its layout, training settings and test sets."""
-
-    layout: DatasetLayout
-    training: tuple[TrainingSetting, ...]
-    tests: tuple[TestSetting, ...]
-
-
-def _regions_from_json(items, where: str) -> tuple[Region, ...]:
-    try:
-        return tuple(
-            Region(float(r["northing"]), float(r["easting"]), float(r.get("half_width", 150.0)))
-            for r in items
-        )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: bad region list ({exc})") from exc
-
-
-def _runs_from_json(value, where: str) -> RunSpec:
-    if value == ALL_BUT_LAST:
-        return ALL_BUT_LAST
-    if isinstance(value, list) and all(isinstance(v, str) for v in value):
-        return tuple(value)
-    if isinstance(value, list) and all(isinstance(v, int) for v in value):
-        return tuple(value)
-    raise ValueError(f"{where}: runs must be {ALL_BUT_LAST!r}, a list of names or of indices")
-
-
-def load_protocol_file(path: str | os.PathLike) -> DatasetProtocol:
-    """Read a dataset's protocol.json (written by ``write_protocol_file``)."""
-    path = Path(path)
-    d = read_json(path)
-    try:
-        name = d["dataset"]
-        layout = DatasetLayout(
-            name,
-            FolderSpec(d["train"]["folder"], d["train"]["csv"]),
-            FolderSpec(d["test"]["folder"], d["test"]["csv"]),
-        )
-        regions = _regions_from_json(d.get("regions", []), str(path))
-        training = tuple(
-            TrainingSetting(
-                t["name"],
-                (TrainingSource(name, _runs_from_json(t["runs"], str(path)), regions),),
-                float(t.get("positive_radius", 10.0)),
-                float(t.get("non_negative_radius", 50.0)),
-            )
-            for t in d.get("training", [])
-        )
-        tests = tuple(
-            TestSetting(
-                t["name"],
-                name,
-                _runs_from_json(t["runs"], str(path)),
-                regions,
-                bool(t.get("whole_area", False)),
-                float(t.get("neighbour_radius", 25.0)),
-            )
-            for t in d.get("test_sets", [])
-        )
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: missing or malformed field {exc}") from exc
-    if path.parent.name != name:
-        raise ValueError(f"{path}: dataset {name!r} does not match its folder {path.parent.name!r}")
-    run_lists = [(t.name, t.sources[0].runs) for t in training] + [(t.name, t.runs) for t in tests]
-    for what, runs in run_lists:
-        for r in runs if runs != ALL_BUT_LAST else ():
-            if isinstance(r, str) and not (path.parent / r).is_dir():
-                raise ValueError(f"{path}: {what!r} names unknown run {r!r} (no {path.parent / r})")
-    return DatasetProtocol(layout, training, tests)
-
-
-def write_protocol_file(
-    path: str | os.PathLike,
-    layout: DatasetLayout,
-    regions: tuple[Region, ...],
-    training: list[dict],
-    tests: list[dict],
-) -> None:
-    """Write protocol.json; ``training`` and ``tests`` entries are dicts of the JSON fields."""
-    doc = {
-        "format": "transloc3d.protocol",
-        "version": 1,
-        "dataset": layout.name,
-        "train": asdict(layout.train),
-        "test": asdict(layout.test),
-        "regions": [asdict(r) for r in regions],
-        "training": training,
-        "test_sets": tests,
-    }
-    atomic_write_text(path, json.dumps(doc, indent=2) + "\n")
-
-
-def dataset_protocol(root: str | os.PathLike, dataset: str) -> DatasetProtocol | None:
-    """The dataset's own protocol.json, or None for the built-in (Oxford, in-house) datasets."""
-    path = Path(root) / canonical_dataset(dataset) / PROTOCOL_FILE
-    return load_protocol_file(path) if path.is_file() else None
 
 
 def resolve_runs(bench: Benchmark, spec: RunSpec, where: str) -> list[str]:
@@ -379,6 +237,9 @@ class TrainingTuples:
 
     def dataset(self, transform=None):
         """A torch Dataset over these submaps (see ``SubmapDataset``)."""
+        # Imported here, not at the top: ``dataset`` brings torch (~180 MB, seconds), which
+        # preparing tuples, the synthetic city and its worker processes never need. The
+        # import graph stays acyclic (dataset imports benchmark only; tests/data/test_imports).
         from transloc3d.data.dataset import SubmapDataset
 
         return SubmapDataset(self.root, self.files, transform=transform)
