@@ -43,9 +43,9 @@ def register(subparsers) -> None:
     q = subparsers.add_parser(
         "prepare-sequence",
         help="turn a KITTI / PCD / PLY / ROS bag sequence into benchmark submaps",
-        description="Cut a LiDAR sequence into submaps in the benchmark format "
-        "(OUT/<dataset>/<run>/<folder>/<timestamp>.bin + positions CSV, sequence.json with the "
-        "preprocessing, protocol.json).",
+        description="Cut a LiDAR sequence into submaps in the benchmark format:\n"
+        "OUT/<dataset>/<run>/<folder>/<timestamp>.bin + positions CSV, sequence.json (the\n"
+        "preprocessing, for queries prepared alike) and protocol.json.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=_SEQUENCE_EPILOG,
     )
