@@ -60,3 +60,56 @@ def write_dataset(root: Path, runs: dict[str, list[tuple[float, float, int]]]) -
         [{"name": "tiny", "runs": sorted(runs), "whole_area": True, "neighbour_radius": 25.0}],
     )
     return root
+
+
+def street_world(rng) -> np.ndarray:
+    """A street in metres along x (-20..160 m): ground at z = 0, walls at y = +-8 m whose
+    height varies along the street, and poles every 9 m."""
+    xs = rng.uniform(-20, 160, 30000)
+    ground = np.stack([xs, rng.uniform(-12, 12, 30000), rng.normal(0, 0.02, 30000)], 1)
+    walls = []
+    for side in (-8.0, 8.0):
+        x = rng.uniform(-20, 160, 15000)
+        h = 4 + 3 * np.sin(x / 7.0) ** 2
+        walls.append(np.stack([x, np.full_like(x, side), rng.uniform(0, 1, 15000) * h], 1))
+    px = np.arange(-20, 160, 9.0)
+    poles = np.concatenate(
+        [np.stack([np.full(60, p), np.full(60, 5.0), np.linspace(0, 5, 60)], 1) for p in px]
+    )
+    return np.concatenate([ground, *walls, poles])
+
+
+def write_pcd(path: Path, pts: np.ndarray) -> None:
+    """A binary PCD file of x, y, z float32 points."""
+    head = (
+        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        f"WIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\nDATA binary\n"
+    )
+    path.write_bytes(head.encode() + pts.astype("<f4").tobytes())
+
+
+def street_scan(world: np.ndarray, x: float) -> np.ndarray:
+    """What a sensor 1.8 m above the street at (x, 0) sees within 30 m, in its own frame."""
+    return world[np.abs(world[:, 0] - x) < 30] - [x, 0.0, 1.8]
+
+
+def prepare_street_sequence(tmp_path: Path, cli_main) -> tuple[Path, np.ndarray, np.ndarray]:
+    """PCD scans driving out along the street and back (x = 0, 10, ..., 60, 50, ..., 0, a scan
+    every 5 s from t = 100 s) with TUM poses, through `transloc3d prepare-sequence`
+    (--single-scan): returns the prepared run folder, the scans' x and their times."""
+    world = street_world(np.random.default_rng(0))
+    xs = np.concatenate([np.arange(0, 61, 10), np.arange(50, -1, -10)]).astype(float)
+    times = 100.0 + 5.0 * np.arange(len(xs))
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    lines = []
+    for i, (x, t) in enumerate(zip(xs, times, strict=True)):
+        write_pcd(scans / f"scan{i:03d}.pcd", street_scan(world, x))
+        lines.append(f"{t:.3f} {x} 0 1.8 0 0 0 1")
+    poses = tmp_path / "poses.txt"
+    poses.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "prepared"
+    args = ["prepare-sequence", "--format", "pcd", "--scans", str(scans), "--poses", str(poses)]
+    args += ["--out", str(out), "--dataset", "street", "--run", "r0", "--single-scan"]
+    assert cli_main([*args, "--spacing", "10"]) == 0
+    return out / "street" / "r0", xs, times

@@ -4,12 +4,11 @@ sequence made by `transloc3d prepare-sequence`."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.eval.helpers import make_checkpoint
+from tests.eval.helpers import make_checkpoint, prepare_street_sequence
 from transloc3d.eval.loop_closure import LoopClosureParams, loop_closure
 
 # Eight scans, 10 s apart, on the x axis (metres); 1-D descriptors.  Window 30 s, 3 m, 20 m.
@@ -97,54 +96,13 @@ def test_bad_inputs():
         LoopClosureParams(30.0, 5.0, 4.0)
 
 
-def _world(rng) -> np.ndarray:
-    """A 140 m street: ground, building walls at +-8 m with a varying height, poles."""
-    xs = rng.uniform(-20, 160, 30000)
-    ground = np.stack([xs, rng.uniform(-12, 12, 30000), rng.normal(0, 0.02, 30000)], 1)
-    walls = []
-    for side in (-8.0, 8.0):
-        x = rng.uniform(-20, 160, 15000)
-        h = 4 + 3 * np.sin(x / 7.0) ** 2
-        walls.append(np.stack([x, np.full_like(x, side), rng.uniform(0, 1, 15000) * h], 1))
-    px = np.arange(-20, 160, 9.0)
-    poles = np.concatenate(
-        [np.stack([np.full(60, p), np.full(60, 5.0), np.linspace(0, 5, 60)], 1) for p in px]
-    )
-    return np.concatenate([ground, *walls, poles])
-
-
-def _write_pcd(path: Path, pts: np.ndarray) -> None:
-    head = (
-        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
-        f"WIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\nDATA binary\n"
-    )
-    path.write_bytes(head.encode() + pts.astype("<f4").tobytes())
-
-
 def test_cli_loop_closure_on_a_prepared_pcd_sequence(tmp_path, cli_main, capsys):
-    # Out along the street and back: x = 0, 10, ..., 60, 50, ..., 0, a scan every 5 s.
-    rng = np.random.default_rng(0)
-    world = _world(rng)
-    xs = np.concatenate([np.arange(0, 61, 10), np.arange(50, -1, -10)]).astype(float)
-    times = 100.0 + 5.0 * np.arange(len(xs))
-    scans = tmp_path / "scans"
-    scans.mkdir()
-    lines = []
-    for i, (x, t) in enumerate(zip(xs, times, strict=True)):
-        near = world[np.abs(world[:, 0] - x) < 30]
-        _write_pcd(scans / f"scan{i:03d}.pcd", near - [x, 0.0, 1.8])
-        lines.append(f"{t:.3f} {x} 0 1.8 0 0 0 1")
-    poses = tmp_path / "poses.txt"
-    poses.write_text("\n".join(lines) + "\n")
-    out = tmp_path / "prepared"
-    prep = ["prepare-sequence", "--format", "pcd", "--scans", str(scans), "--poses", str(poses)]
-    prep += ["--out", str(out), "--dataset", "street", "--run", "r0", "--single-scan"]
-    assert cli_main([*prep, "--spacing", "10"]) == 0
+    run_dir, xs, times = prepare_street_sequence(tmp_path, cli_main)
     capsys.readouterr()
 
     ckpt = make_checkpoint(tmp_path / "m.pt")
     res_json, png = tmp_path / "lc.json", tmp_path / "pr.png"
-    args = ["loop-closure", "--checkpoint", str(ckpt), "--sequence", str(out / "street" / "r0")]
+    args = ["loop-closure", "--checkpoint", str(ckpt), "--sequence", str(run_dir)]
     args += ["--json", str(res_json), "--plot", str(png), "--quiet", "--revisit", "3"]
     assert cli_main(args) == 0
     text = capsys.readouterr().out
@@ -161,6 +119,9 @@ def test_cli_loop_closure_on_a_prepared_pcd_sequence(tmp_path, cli_main, capsys)
     # The curve recomputed from the matches by a loop over thresholds (LoGG3D-Net's counting).
     d = np.array(doc["matches"]["descriptor_distance"])
     m = np.array(doc["matches"]["match_distance_m"])
+    match = np.array(doc["matches"]["match"])
+    assert (times[match] <= times[q] - 30).all()  # every match is a candidate
+    np.testing.assert_allclose(m, np.abs(xs[match] - xs[q]), atol=1e-6)
     rev = np.array(want)
     best = 0.0
     for k, t in enumerate(doc["curve"]["threshold"]):
