@@ -26,14 +26,27 @@ RUNS = {
 }
 
 
+# Two runs of two submaps, for the tests that evaluate many times: b's second is 300 m away.
+SMALL = {"a": [(0.0, 0.0, 0), (0.0, 30.0, 1)], "b": [(1.0, 1.0, 0), (0.0, 300.0, 9)]}
+
+
 @pytest.fixture
 def bench(tmp_path):
-    return write_dataset(tmp_path / "bench", RUNS)
+    return write_dataset(tmp_path / "bench", SMALL)
 
 
 @pytest.fixture
 def ckpts(tmp_path):
     return make_checkpoint(tmp_path / "a.pt", 0), make_checkpoint(tmp_path / "b.pt", 1)
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+    """One benchmark, two checkpoints and their evaluation, for the tests that only read."""
+    tmp = tmp_path_factory.mktemp("shared")
+    root = write_dataset(tmp / "bench", RUNS)
+    ckpts = make_checkpoint(tmp / "a.pt", 0), make_checkpoint(tmp / "b.pt", 1)
+    return root, ckpts, evaluate_checkpoints(list(ckpts), root, ["tiny"], batch_size=3)
 
 
 def oracle(ckpt_path: Path, root: Path) -> tuple[float, float, np.ndarray, dict]:
@@ -80,22 +93,26 @@ def oracle(ckpt_path: Path, root: Path) -> tuple[float, float, np.ndarray, dict]
     return curve[0], 100 * np.mean(one_pct), curve, pairs
 
 
-def test_evaluate_matches_the_brute_force_oracle(bench, ckpts):
-    res = evaluate_checkpoint(ckpts[0], bench, ["tiny"], batch_size=3)
-    d = res.datasets["tiny"]
-    ar1, ar1pct, curve, pairs = oracle(ckpts[0], bench)
-    assert d.ar_1 == pytest.approx(ar1) and d.ar_1pct == pytest.approx(ar1pct)
-    np.testing.assert_allclose(d.recall_at_n, curve)
-    assert {(p.database_run, p.query_run): p.queries for p in d.pairs} == pairs
-    assert d.runs == ["a", "b", "c"] and len(d.pairs) == 6
-    assert res.hash == read_checkpoint(ckpts[0]).hash and d.protocol_key
+def test_evaluate_matches_the_brute_force_oracle(shared):
+    root, ckpts, ev = shared
+    for path, res in zip(ckpts, ev.checkpoints, strict=True):
+        d = res.datasets["tiny"]
+        ar1, ar1pct, curve, pairs = oracle(path, root)
+        assert d.ar_1 == pytest.approx(ar1) and d.ar_1pct == pytest.approx(ar1pct)
+        np.testing.assert_allclose(d.recall_at_n, curve)
+        assert {(p.database_run, p.query_run): p.queries for p in d.pairs} == pairs
+        assert d.runs == ["a", "b", "c"] and len(d.pairs) == 6
+        assert res.hash == read_checkpoint(path).hash and d.protocol_key
 
 
 def test_cache_is_reused_and_never_stale(bench, ckpts, tmp_path):
-    first = evaluate_checkpoint(ckpts[0], bench)
-    d1 = first.datasets["tiny"]
+    off = evaluate_checkpoint(ckpts[0], bench, use_cache=False, cache_dir=tmp_path / "c")
+    assert off.datasets["tiny"].cache_path is None and not (tmp_path / "c").exists()
+
+    d1 = evaluate_checkpoint(ckpts[0], bench).datasets["tiny"]
     assert not d1.from_cache and d1.cache_path.is_file()
     assert d1.cache_path.parent == bench / ".transloc3d_cache" / "descriptors"
+    assert d1.ar_1 == off.datasets["tiny"].ar_1
     again = evaluate_checkpoint(ckpts[0], bench).datasets["tiny"]
     assert again.from_cache and again.ar_1 == d1.ar_1
     np.testing.assert_array_equal(again.recall_at_n, d1.recall_at_n)
@@ -104,18 +121,19 @@ def test_cache_is_reused_and_never_stale(bench, ckpts, tmp_path):
     other = evaluate_checkpoint(ckpts[1], bench).datasets["tiny"]
     assert not other.from_cache and other.cache_path != d1.cache_path
 
+    def fresh():
+        return evaluate_checkpoint(ckpts[0], bench, use_cache=False).datasets["tiny"]
+
     # A submap rewritten with other content: same file name, same size, new descriptors.
     f = bench / "tiny" / "b" / "pointcloud_20m" / "1000000.bin"
     write_bin(f, place_cloud(7, "b"))
     changed = evaluate_checkpoint(ckpts[0], bench).datasets["tiny"]
     assert not changed.from_cache
-    assert changed.ar_1 == pytest.approx(oracle(ckpts[0], bench)[0])
+    np.testing.assert_array_equal(changed.recall_at_n, fresh().recall_at_n)
 
     # A moved CSV position changes the protocol key, hence the cache entry.
-    csv = bench / "tiny" / "c" / "pointcloud_locations_20m.csv"
-    rows = [r[:2] for r in RUNS["c"]]
-    rows[3] = (0.0, 90.0)
-    write_locations_csv(csv, [str(1_000_000 * (i + 1)) for i in range(4)], np.array(rows))
+    csv = bench / "tiny" / "b" / "pointcloud_locations_20m.csv"
+    write_locations_csv(csv, ["1000000", "2000000"], np.array([(1.0, 1.0), (0.0, 31.0)]))
     moved = evaluate_checkpoint(ckpts[0], bench).datasets["tiny"]
     assert not moved.from_cache and moved.protocol_key != changed.protocol_key
     assert sum(p.queries for p in moved.pairs) > sum(p.queries for p in changed.pairs)
@@ -126,13 +144,8 @@ def test_cache_is_reused_and_never_stale(bench, ckpts, tmp_path):
     assert not redo.from_cache and redo.ar_1 == moved.ar_1
 
 
-def test_no_cache_writes_nothing(bench, ckpts):
-    d = evaluate_checkpoint(ckpts[0], bench, use_cache=False).datasets["tiny"]
-    assert d.cache_path is None and not (bench / ".transloc3d_cache" / "descriptors").exists()
-
-
-def test_several_checkpoints_table_and_curves(bench, ckpts):
-    ev = evaluate_checkpoints(list(ckpts), bench, ["tiny"])
+def test_several_checkpoints_table_and_curves(shared):
+    ev = shared[2]
     assert ev.labels() == ["a.pt", "b.pt"]
     lines = ev.table().splitlines()
     assert "tiny" in lines[0] and "AR@1" in lines[1] and "AR@1%" in lines[1]
@@ -142,33 +155,37 @@ def test_several_checkpoints_table_and_curves(bench, ckpts):
     assert set(ev.recall_curves()) == {"a.pt", "b.pt"}
 
 
-def test_unknown_test_set_names_the_root_and_what_exists(bench, ckpts):
+def test_unknown_test_set_names_the_root_and_what_exists(shared):
+    root, ckpts, _ = shared
     with pytest.raises(ValueError, match=r"no test set 'oxford' \(available: tiny\)"):
-        evaluate_checkpoints([ckpts[0]], bench, ["oxford"])
+        evaluate_checkpoints([ckpts[0]], root, ["oxford"])
 
 
-def test_cli_eval_table_json_and_plot(bench, ckpts, tmp_path, cli_main, capsys):
+def test_cli_eval_table_json_and_plot(shared, tmp_path, cli_main, capsys):
+    root, ckpts, ev = shared
     out_json, out_png = tmp_path / "m.json", tmp_path / "r.png"
-    args = ["eval", "--checkpoint", str(ckpts[0]), str(ckpts[1]), "--root", str(bench)]
+    args = ["eval", "--checkpoint", str(ckpts[0]), str(ckpts[1]), "--root", str(root)]
     args += ["--dataset", "tiny", "--json", str(out_json), "--plot", str(out_png), "--quiet"]
     assert cli_main(args) == 0
     out = capsys.readouterr().out
-    assert "a.pt" in out and "b.pt" in out and "AR@1%" in out
+    assert out.splitlines()[:4] == ev.table().splitlines()
+    assert out.count("read from the cache") == 2  # the fixture computed them
     doc = json.loads(out_json.read_text())
     assert doc["format"] == "transloc3d.eval" and doc["datasets"] == ["tiny"]
-    ar1, ar1pct, curve, _ = oracle(ckpts[0], bench)
-    first = doc["checkpoints"][0]
-    assert first["hash"] == read_checkpoint(ckpts[0]).hash
-    assert "run_config" in first and first["model_config"]["name"] == "minkloc3d"
-    t = first["datasets"]["tiny"]
-    assert t["ar_1"] == pytest.approx(ar1) and t["ar_1pct"] == pytest.approx(ar1pct)
-    assert len(t["recall_at_n"]) == 25 and t["protocol_key"]
-    pair = t["pairs"][0]
-    assert {"database_run", "query_run", "queries", "ar_1"} <= set(pair)
+    for ck, res in zip(doc["checkpoints"], ev.checkpoints, strict=True):
+        assert ck["hash"] == res.hash and ck["checkpoint"] == str(res.checkpoint)
+        assert "run_config" in ck and ck["model_config"]["name"] == "minkloc3d"
+        t, want = ck["datasets"]["tiny"], res.datasets["tiny"]
+        assert t["ar_1"] == pytest.approx(want.ar_1)
+        assert t["ar_1pct"] == pytest.approx(want.ar_1pct)
+        np.testing.assert_allclose(t["recall_at_n"], want.recall_at_n)
+        assert len(t["recall_at_n"]) == 25 and t["protocol_key"] == want.protocol_key
+        rows = [(p["database_run"], p["query_run"], p["queries"], p["ar_1"]) for p in t["pairs"]]
+        assert rows == [
+            (p.database_run, p.query_run, p.queries, None if p.ar_1 is None else 100 * p.ar_1)
+            for p in want.pairs
+        ]
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # The second run reads the descriptors back from the cache.
-    assert cli_main(args) == 0
-    assert "read from the cache" in capsys.readouterr().out
 
 
 def test_cli_eval_bad_checkpoint_names_the_file(bench, tmp_path, cli_main, capsys):

@@ -16,13 +16,14 @@ WORLD = street_world(np.random.default_rng(0))
 PLACES = (0.0, 40.0, 80.0)
 
 
-@pytest.fixture
-def ckpt(tmp_path):
-    return make_checkpoint(tmp_path / "m.pt", 0)
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "m.pt", 0)
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def rec(ckpt):
+    """Three places of the street; the tests only query and save it."""
     r = PlaceRecognizer.from_checkpoint(ckpt)
     for x in PLACES:
         r.add(street_scan(WORLD, x), (x, 0.0), {"run": "drive", "timestamp": int(x), "file": ""})
