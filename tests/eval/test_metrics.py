@@ -12,6 +12,7 @@ from transloc3d.eval.metrics import (
     N_MAX,
     average_pairs,
     evaluate_sets,
+    exact_top_k,
     nearest_neighbours,
     one_percent_k,
     pair_recall,
@@ -142,3 +143,24 @@ def test_bad_shapes_are_refused():
         nearest_neighbours(DB5, np.zeros((1, 3)), 1)
     with pytest.raises(ValueError, match="neighbour lists"):
         pair_recall(DB5, _q(0.0, 1.0), [np.array([0])])
+
+
+@pytest.mark.parametrize("k", [1, 5, 25])
+def test_exact_top_k_matches_brute_force_with_duplicates_and_limits(k):
+    rng = np.random.default_rng(k)
+    db = rng.normal(size=(300, 16))
+    db[100:110] = db[5]  # exact ties: equal distances must rank the lower index first
+    db[200] = db[7] + 1e-12  # a near tie the GEMM form cannot resolve
+    qs = np.concatenate([rng.normal(size=(40, 16)), db[[5, 7, 150]]])
+    limit = rng.integers(1, 301, len(qs))
+    for lim in (None, limit):
+        idx, dist = exact_top_k(db, qs, k, lim)
+        for i, q in enumerate(qs):
+            d = np.sqrt(((db - q) ** 2).sum(1))
+            if lim is not None:
+                d[lim[i] :] = np.inf
+            # Brute force: sort by (distance, index), the tie rule.
+            want = np.lexsort((np.arange(len(db)), d))[:k]
+            finite = np.isfinite(d[want])
+            assert idx[i][finite].tolist() == want[finite].tolist()
+            np.testing.assert_allclose(dist[i][finite], d[want][finite], rtol=0, atol=1e-12)

@@ -26,7 +26,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
+
+from transloc3d.eval.metrics import exact_top_k
 
 
 @dataclass(frozen=True)
@@ -147,32 +148,17 @@ class LoopClosureResult:
         }
 
 
-def _top1_in_prefix(
-    desc: np.ndarray, pos: np.ndarray, prefix: np.ndarray, queries: np.ndarray, revisit_m: float
-):
-    """For each query i: the nearest of the first prefix[i] descriptors (exact distances, equal
-    distances: the lower index), and whether any of those lies within revisit_m in space."""
-    x = torch.as_tensor(desc, dtype=torch.float64)
-    p = torch.as_tensor(pos, dtype=torch.float64)
-    n = len(desc)
-    match = np.zeros(len(queries), dtype=np.int64)
-    dist = np.zeros(len(queries))
-    revisit = np.zeros(len(queries), dtype=bool)
-    step = max(1, int(4_000_000 // max(1, n * desc.shape[1])))
-    cols = torch.arange(n)
+def _revisits(pos: np.ndarray, prefix: np.ndarray, queries: np.ndarray, radius: float):
+    """Whether any of the first prefix[i] positions lies within radius of query i."""
+    out = np.zeros(len(queries), dtype=bool)
+    step = max(1, 2_000_000 // max(1, len(pos)))
+    cols = np.arange(len(pos))
     for s in range(0, len(queries), step):
-        q = torch.as_tensor(queries[s : s + step])
-        d = torch.cdist(x[q], x, compute_mode="donot_use_mm_for_euclid_dist")
-        outside = cols[None, :] >= torch.as_tensor(prefix[queries[s : s + step]])[:, None]
-        d[outside] = torch.inf
-        # min over a row returns the first minimum: the earlier scan wins a tie.
-        best = torch.argmin(d, dim=1)
-        match[s : s + step] = best.numpy()
-        dist[s : s + step] = d.gather(1, best[:, None])[:, 0].numpy()
-        sp = torch.sqrt(((p[q][:, None, :] - p[None, :, :]) ** 2).sum(-1))
-        sp[outside] = torch.inf
-        revisit[s : s + step] = (sp <= revisit_m).any(1).numpy()
-    return match, dist, revisit
+        q = queries[s : s + step]
+        d = np.sqrt(((pos[q][:, None, :] - pos[None, :, :]) ** 2).sum(-1))
+        d[cols[None, :] >= prefix[q][:, None]] = np.inf
+        out[s : s + step] = (d <= radius).any(1)
+    return out
 
 
 def loop_closure(
@@ -208,7 +194,10 @@ def loop_closure(
             f"loop closure: no scan has a scan at least {params.time_window_s:g} s older "
             f"({n} scans over {span:.1f} s)"
         )
-    match, ddist, revisit = _top1_in_prefix(desc, pos, prefix, queries, params.revisit_m)
+    # Exact distances; equal ones rank the lower index, i.e. the earlier scan, first.
+    top, top_d = exact_top_k(desc, desc[queries], 1, limit=prefix[queries])
+    match, ddist = top[:, 0], top_d[:, 0]
+    revisit = _revisits(pos, prefix, queries, params.revisit_m)
     mdist = np.sqrt(((pos[queries] - pos[match]) ** 2).sum(1))
 
     thresholds = np.unique(ddist)

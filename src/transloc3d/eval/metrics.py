@@ -5,9 +5,10 @@ For every ordered pair (database run, query run) of different runs, each query w
 true neighbour in that database is counted; Recall@N is the share of them whose first true
 neighbour is among the N nearest descriptors (Euclidean), and AR@1% is Recall@k with
 ``k = max(round(|database| / 100), 1)`` (Python's round: ties to even). Both are averaged over
-the pairs that count at least one query. Distances are computed exactly (no ||a||^2 - 2ab +
-||b||^2 expansion) and equal distances rank the lower database index first, so ties are decided
-the same way on every machine.
+the pairs that count at least one query. Distances are exact: the ||a||^2 - 2ab + ||b||^2
+expansion only proposes candidates, which are then measured by their differences, and equal
+distances rank the lower database index first, so ties are decided the same way on every
+machine.
 """
 
 from __future__ import annotations
@@ -26,21 +27,68 @@ def one_percent_k(database_size: int) -> int:
     return max(int(round(database_size / 100)), 1)
 
 
-def nearest_neighbours(database: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
-    """(q, min(k, n)) indices of the k nearest database rows of each query (Euclidean, exact;
-    ties: lower index first)."""
+def exact_top_k(
+    database, queries, k: int, limit: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, distances), each (q, min(k, n)): the k nearest database rows of each query by
+    exact Euclidean distance (float64), equal distances ranking the lower index first.
+
+    ``limit[i]``: only the first ``limit[i]`` database rows are candidates for query i (rows
+    without enough candidates get distance inf). Candidates are found with GEMM-based
+    distances, then the nearest ``k + 8`` are measured exactly and ranked; a query whose k-th
+    exact distance is not clearly below every distance left out (float64 rounding of the
+    GEMM form is ~1e-13 relative, the margin 1e-9) is ranked over the whole database exactly.
+    """
     db = torch.as_tensor(np.asarray(database), dtype=torch.float64)
     qs = torch.as_tensor(np.asarray(queries), dtype=torch.float64)
     if db.ndim != 2 or qs.ndim != 2 or db.shape[1] != qs.shape[1]:
         raise ValueError(f"descriptor shapes {tuple(db.shape)} and {tuple(qs.shape)} do not match")
-    k = min(k, db.shape[0])
-    out = np.zeros((qs.shape[0], k), dtype=np.int64)
-    # Chunks keep the exact difference tensor of cdist near 64 MB.
-    step = max(1, int(8_000_000 // max(1, db.shape[0] * db.shape[1])))
-    for i in range(0, qs.shape[0], step):
-        d = torch.cdist(qs[i : i + step], db, compute_mode="donot_use_mm_for_euclid_dist")
-        out[i : i + step] = torch.sort(d, dim=1, stable=True).indices[:, :k].numpy()
-    return out
+    n, dim = db.shape
+    k = min(k, n)
+    idx_out = np.zeros((qs.shape[0], k), dtype=np.int64)
+    dist_out = np.zeros((qs.shape[0], k))
+    if k == 0 or qs.shape[0] == 0:
+        return idx_out, dist_out
+    m = min(n, k + 8)
+    db_sq = (db * db).sum(1)
+    db_sq_max = float(db_sq.max())
+    cols = torch.arange(n)
+    lim = None if limit is None else torch.as_tensor(np.asarray(limit), dtype=torch.int64)
+    step = max(1, min(4_000_000 // n, 8_000_000 // (m * dim)))
+    for s in range(0, qs.shape[0], step):
+        q = qs[s : s + step]
+        q_sq = (q * q).sum(1)
+        approx = (q_sq[:, None] - 2.0 * (q @ db.T) + db_sq[None, :]).clamp_min_(0.0)
+        hidden = None
+        if lim is not None:
+            hidden = cols[None, :] >= lim[s : s + step, None]
+            approx[hidden] = torch.inf
+        cand_d, cand = torch.topk(approx, m, dim=1, largest=False)
+        exact = torch.sqrt(((q[:, None, :] - db[cand]) ** 2).sum(-1))
+        exact[torch.isinf(cand_d)] = torch.inf
+        cand_np, exact_np = cand.numpy(), exact.numpy()
+        order = np.lexsort((cand_np, exact_np), axis=-1)[:, :k]
+        top_i = np.take_along_axis(cand_np, order, 1)
+        top_d = np.take_along_axis(exact_np, order, 1)
+        if m < n:
+            # Everything left out is at least this far (squared) by the GEMM form.
+            boundary = cand_d[:, -1].numpy()
+            margin = 1e-9 * (q_sq.numpy() + db_sq_max + 1.0)
+            unsure = ~(top_d[:, -1] ** 2 < boundary - margin) & np.isfinite(boundary)
+            for r in np.flatnonzero(unsure):
+                d = torch.cdist(q[r : r + 1], db, compute_mode="donot_use_mm_for_euclid_dist")[0]
+                if hidden is not None:
+                    d[hidden[r]] = torch.inf
+                full = torch.sort(d, stable=True)
+                top_i[r], top_d[r] = full.indices[:k].numpy(), full.values[:k].numpy()
+        idx_out[s : s + step], dist_out[s : s + step] = top_i, top_d
+    return idx_out, dist_out
+
+
+def nearest_neighbours(database: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
+    """(q, min(k, n)) indices of the k nearest database rows of each query (Euclidean, exact;
+    ties: lower index first); see :func:`exact_top_k`."""
+    return exact_top_k(database, queries, k)[0]
 
 
 @dataclass
