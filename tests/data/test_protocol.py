@@ -266,3 +266,12 @@ def test_load_benchmark_sorts_runs(baseline_root):
     b = load_benchmark(baseline_root, "oxford")
     assert b.run_names() == ["run_a", "run_b", "run_c"]
     assert len(b.run("run_a").train) == 6
+
+
+def test_reference_refinement_is_inhouse_only(full_root, tmp_path):
+    ref = P.build_training_tuples(full_root, "refine", cache_dir=tmp_path / "c")
+    t = P.build_training_tuples(full_root, "refine_inhouse", cache_dir=tmp_path / "c")
+    assert t.run_names == [r for r in ref.run_names if r.startswith("inhouse_datasets/")]
+    assert t.positive_radius == 12.5 and len(t) == 9
+    assert [p.tolist() for p in t.positives[:3]] == [[2], [2], [0, 1]]  # the 12.5 m boundary
+    assert "refine_inhouse" in [s.name for s in P.settings_for_root(full_root)[0]]

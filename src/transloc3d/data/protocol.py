@@ -97,7 +97,14 @@ RESIDENTIAL_TEST = TestSetting(
     "residential", "inhouse_datasets", tuple(range(5, 10)), RESIDENTIAL_REGIONS
 )
 BUSINESS_TEST = TestSetting("business", "inhouse_datasets", tuple(range(0, 5)), (), True)
-BUILTIN_TRAINING = {"baseline": BASELINE, "refine": REFINE}
+# The reference code's refinement: in-house U.S. + R.A. only (its Oxford block is commented out).
+REFINE_INHOUSE = TrainingSetting(
+    "refine_inhouse",
+    (TrainingSource("inhouse_datasets", tuple(range(5, 15)), ALL_REGIONS),),
+    12.5,
+    50.0,
+)
+BUILTIN_TRAINING = {"baseline": BASELINE, "refine": REFINE, "refine_inhouse": REFINE_INHOUSE}
 BUILTIN_TESTS = {t.name: t for t in (OXFORD_TEST, UNIVERSITY_TEST, RESIDENTIAL_TEST, BUSINESS_TEST)}
 
 
@@ -552,6 +559,7 @@ def settings_for_root(root: str | os.PathLike) -> tuple[list[TrainingSetting], l
     if has_oxford and has_inhouse:
         training.append(REFINE)
     if has_inhouse:
+        training.append(REFINE_INHOUSE)
         tests += [UNIVERSITY_TEST, RESIDENTIAL_TEST, BUSINESS_TEST]
     return training, tests
 
