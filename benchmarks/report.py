@@ -113,7 +113,65 @@ def model_table(payload: dict) -> str:
     return "\n".join(lines)
 
 
-RENDERERS = {"sparse_conv": sparse_conv_table, "model": model_table}
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def train_table(payload: dict) -> str:
+    """benchmarks/train.py: per training step, speed, the time outside the network, FLOP/s."""
+    lines = [_header(payload)]
+    if payload.get("quick"):
+        lines[0] += " — `--quick`: a check that the script runs, not the benchmark's rows"
+    ds = payload.get("dataset", {})
+    lines[0] += (
+        f"; {ds.get('training_submaps')} training submaps of `{ds.get('root')}` "
+        f"(setting {ds.get('setting')})"
+    )
+    lines += [
+        "",
+        "| model | batch | backprop | batches | clouds/s | s/step (best) | outside network % "
+        "(wait · masks · collate · loss) | optimizer % | GFLOP/cloud fwd | GFLOP/step "
+        "| GFLOP/s | % of GEMM peak (best step) | peak memory added |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in payload["results"]:
+        sh = r["shares"]
+        parts = " · ".join(_pct(sh[p]) for p in ("wait", "masks", "collate", "loss"))
+        backprop = f"multi-staged ({r['chunk_size']})" if r["multistage"] else "one pass"
+        batches = r["batches_source"]
+        if batches != "sampler":
+            batches += f" ({r['distinct_submaps_per_batch']:.0f} distinct)"
+        lines.append(
+            f"| {r['model']} | {r['batch']} | {backprop} | {batches} | {r['clouds_per_s']:.1f} "
+            f"| {r['step_s']:.2f} ({r['step_s_best']:.2f}) "
+            f"| {_pct(r['outside_network_share'])} ({parts}) | {_pct(sh['optimizer'])} "
+            f"| {r['gflop_per_cloud_forward']:.2f} | {r['gflop_per_step']:.0f} "
+            f"| {r['gflop_per_s']:.0f} | {r['pct_of_gemm_peak']:.1f} "
+            f"({r['pct_of_gemm_peak_best_step']:.1f}) | {_mib(r)} |"
+        )
+    s = payload["summary"]
+    targets = []
+    for model in ("transloc3d", "minkloc3d"):
+        share = s.get(f"{model}_batch32_outside_network_share")
+        if share is not None:
+            met = "met" if s[f"{model}_batch32_outside_share_met"] else "not met"
+            targets.append(
+                f"{model} outside the network at batch 32: {_pct(share)} % "
+                f"(target at most {100 * s['target_outside_network_share_max']:.0f} %: {met})"
+            )
+    pct = s.get("transloc3d_batch32_pct_of_peak")
+    if pct is not None:
+        met = "met" if s["transloc3d_batch32_pct_met"] else "not met"
+        targets.append(
+            f"transloc3d training step at batch 32: {pct:.1f} % of the GEMM peak "
+            f"(target at least {s['target_transloc3d_pct_of_peak_min']:.0f} %: {met})"
+        )
+    if targets:
+        lines += ["", "; ".join(targets) + "."]
+    return "\n".join(lines)
+
+
+RENDERERS = {"sparse_conv": sparse_conv_table, "model": model_table, "train": train_table}
 
 
 def update_readme(readme: Path) -> None:
