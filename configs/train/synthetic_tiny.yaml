@@ -20,5 +20,5 @@ schedule:
   gamma: 0.1
 augment: {enabled: true}
 validation: {every_epochs: 5, metric: ar_1}
-checkpoint: {every_steps: 0}
+checkpoint: {every_steps: 10}
 seed: 0

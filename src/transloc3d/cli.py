@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "transloc3d.eval.commands",
     "transloc3d.retrieval.commands",
     "transloc3d.viz.commands",
+    "transloc3d.demo.commands",
 )
 
 

@@ -1,0 +1,222 @@
+"""The demo: from nothing to a TransLoc3D-vs-MinkLoc3D table on the synthetic benchmark.
+
+Steps, each reused when already done (an interrupted demo goes on where it stopped):
+
+1. the ``small`` synthetic benchmark under ``OUT/data`` (generated once);
+2. TransLoc3D and MinkLoc3D trained with the same recipe (:data:`DEMO_RECIPE`, the one in
+   ``configs/train/synthetic_tiny.yaml``) for the same number of epochs, under ``OUT/runs``;
+   an unfinished run is resumed, a finished one kept;
+3. both trained models and their random initial weights (``init.pt``) evaluated under the
+   benchmark protocol on the test runs;
+4. the comparison table, the Recall@N plot, retrieval pictures and the ARF branch weights.
+
+Everything goes under ``OUT``; ``OUT/INDEX.md`` says what each file is.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from transloc3d.utils.io import atomic_write_text
+
+#: The training recipe of the demo (the paper's, sized for minutes on 2 CPU cores); the same
+#: keys and values as configs/train/synthetic_tiny.yaml, which a test keeps equal.
+DEMO_RECIPE = {
+    "data": {"setting": "synthetic", "workers": 1},
+    "sampler": {
+        "batch_size": 16,
+        "batch_size_limit": 32,
+        "batch_expansion_th": 0.7,
+        "batch_expansion_rate": 1.4,
+    },
+    "loss": {"name": "triplet", "margin": 0.2, "swap": True},
+    "miner": {"name": "batch_hard"},
+    "optim": {"name": "adam", "lr": 1e-3, "weight_decay": 0.0},
+    "schedule": {"epochs": 30, "milestones": [20], "gamma": 0.1},
+    "augment": {"enabled": True},
+    "validation": {"every_epochs": 5, "metric": "ar_1"},
+    "checkpoint": {"every_steps": 10},
+    "seed": 0,
+}
+
+#: The two models compared, by label.
+DEMO_MODELS = {"TransLoc3D": "transloc3d", "MinkLoc3D": "minkloc3d"}
+DATASET = "synthetic"
+
+
+@dataclass
+class DemoResult:
+    """What the demo made."""
+
+    out: Path
+    #: Label -> {"ar_1", "ar_1pct"} on the synthetic test set (percent).
+    table: dict[str, dict] = field(default_factory=dict)
+    files: dict[str, str] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def table_text(self) -> str:
+        width = max(len(k) for k in self.table)
+        lines = [f"{'model':<{width}}  {'AR@1':>6}  {'AR@1%':>6}"]
+        for label, row in self.table.items():
+            a1 = "-" if row["ar_1"] is None else f"{row['ar_1']:.1f}"
+            a2 = "-" if row["ar_1pct"] is None else f"{row['ar_1pct']:.1f}"
+            lines.append(f"{label:<{width}}  {a1:>6}  {a2:>6}")
+        return "\n".join(lines)
+
+
+def _say(message: str) -> None:
+    print(f"[demo] {message}", flush=True)
+
+
+def _dataset(out: Path, preset: str) -> Path:
+    from transloc3d.data.synth.generate import generate, preset_config
+
+    root = out / "data"
+    info = root / DATASET / "synth.json"
+    cfg = preset_config(preset)
+    if info.is_file():
+        from dataclasses import asdict
+
+        stored = json.loads(info.read_text()).get("config")
+        if stored == json.loads(json.dumps(asdict(cfg))):
+            _say(f"dataset: reusing {root / DATASET} ({preset} preset, already generated)")
+            return root
+        _say(f"dataset: {root / DATASET} was made with another config: generating it again")
+    _say(f"dataset: generating the {preset} synthetic benchmark under {root}")
+    result = generate(cfg, root, progress=True)
+    print(result.summary())
+    return root
+
+
+#: The mini preset (tests, docs checks) has 4 training submaps in its train split.
+MINI_SAMPLER = {"batch_size": 2, "batch_size_limit": 2}
+
+
+def _train(out, root, model, epochs, device, progress, preset):
+    from transloc3d.models.checkpoint import read_checkpoint
+    from transloc3d.train.config import config_from_mapping
+    from transloc3d.train.trainer import Trainer
+
+    recipe = json.loads(json.dumps(DEMO_RECIPE))
+    recipe["model"] = {"name": model}
+    recipe["data"]["root"] = str(root)
+    recipe["device"] = device
+    if preset == "mini":
+        recipe["sampler"].update(MINI_SAMPLER)
+    if epochs is not None:
+        recipe["schedule"]["epochs"] = epochs
+        milestones = recipe["schedule"]["milestones"]
+        recipe["schedule"]["milestones"] = [m for m in milestones if m < epochs]
+        recipe["validation"]["every_epochs"] = min(recipe["validation"]["every_epochs"], epochs)
+    cfg = config_from_mapping(recipe, "the demo's recipe")
+    run = out / "runs" / model
+    last = run / "last.pt"
+    resume = False
+    if last.is_file():
+        ckpt = read_checkpoint(last)
+        done = ckpt.train_state and ckpt.train_state["state"]["epoch"] >= cfg.schedule.epochs
+        if done and (run / "best.pt").is_file():
+            _say(f"{model}: reusing the trained run {run} ({ckpt.step} steps)")
+            return run
+        _say(f"{model}: resuming the unfinished run {run} at step {ckpt.step}")
+        resume = True
+    else:
+        _say(f"{model}: training for {cfg.schedule.epochs} epochs into {run}")
+    summary = Trainer(cfg, run, resume=resume, progress=progress).fit()
+    _say(
+        f"{model}: {summary.steps} steps; validation AR@1 "
+        f"{_pct(summary.initial_validation)} before, {_pct(summary.last_validation)} after"
+    )
+    return run
+
+
+def _pct(v) -> str:
+    return "-" if not v or v.get("ar_1") is None else f"{v['ar_1']:.1f}"
+
+
+def run_demo(
+    out: str | Path = "out/demo",
+    *,
+    preset: str = "small",
+    epochs: int | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> DemoResult:
+    """Run (or continue) the demo into ``out``; returns what it made."""
+    from transloc3d.eval.evaluate import evaluate_checkpoints
+    from transloc3d.viz.arf import show_arf
+    from transloc3d.viz.curves import plot_recall_curves
+    from transloc3d.viz.retrievals import show_retrievals
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = DemoResult(out)
+    t0 = time.perf_counter()
+    root = _dataset(out, preset)
+    result.seconds["dataset"] = time.perf_counter() - t0
+    runs = {}
+    for label, model in DEMO_MODELS.items():
+        t = time.perf_counter()
+        runs[label] = _train(out, root, model, epochs, device, progress, preset)
+        result.seconds[f"train {label}"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    _say("evaluating the trained models and their random initial weights on the test runs")
+    entries = []
+    for label, run in runs.items():
+        entries += [(f"{label} (trained)", run / "best.pt")]
+        entries += [(f"{label} (random weights)", run / "init.pt")]
+    evaluation = evaluate_checkpoints(
+        [p for _, p in entries], root, [DATASET], device=device, progress=progress
+    )
+    curves = {}
+    for (label, _), ck in zip(entries, evaluation.checkpoints, strict=True):
+        d = ck.datasets[DATASET]
+        result.table[label] = {"ar_1": d.ar_1, "ar_1pct": d.ar_1pct}
+        if d.recall_at_n is not None:
+            curves[label] = d.recall_at_n
+    result.seconds["evaluate"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    files = result.files
+    metrics = out / "metrics.json"
+    atomic_write_text(metrics, json.dumps(evaluation.to_dict(), indent=2, default=str) + "\n")
+    files["metrics.json"] = "metrics of every checkpoint (AR@1, AR@1%, Recall@1..25, per pair)"
+    plot_recall_curves(curves, out / "recall.png", title="Recall@N, synthetic test runs")
+    files["recall.png"] = "Recall@N of the trained and random-weight models"
+    for label, run in runs.items():
+        name = f"retrievals_{DEMO_MODELS[label]}.png"
+        show_retrievals(run / "best.pt", root, DATASET, out / name, device=device)
+        files[name] = f"{label}: queries and their top 4 (green: same place, red: another)"
+    show_arf(runs["TransLoc3D"] / "best.pt", out / "arf.png", root=root, dataset=DATASET)
+    files["arf.png"] = "TransLoc3D's ARF: which receptive field dominates at each voxel"
+    result.seconds["pictures"] = time.perf_counter() - t
+
+    table = result.table_text()
+    files["results.md"] = "the comparison table (this run's numbers and the command)"
+    atomic_write_text(
+        out / "results.md",
+        "# transloc3d demo\n\nCommand: `transloc3d demo --out "
+        f"{out}`; test set: the {preset} synthetic benchmark's {DATASET} test runs, "
+        "averaged over the ordered (database, query) run pairs.\n\n```text\n" + table + "\n```\n",
+    )
+    for label in runs:
+        files[f"runs/{DEMO_MODELS[label]}/"] = (
+            f"{label}'s run: config.yaml, log.jsonl, init.pt, last.pt, best.pt, tensorboard/"
+        )
+    files["data/"] = f"the {preset} synthetic benchmark (PointNetVLAD layout)"
+    files["results.json"] = "the table, the seconds each stage took and this list, as JSON"
+    files["INDEX.md"] = "this list"
+    index = ["# What the demo wrote", ""]
+    index += [f"- `{name}`: {what}" for name, what in files.items()]
+    atomic_write_text(out / "INDEX.md", "\n".join(index) + "\n")
+    result.seconds["total"] = time.perf_counter() - t0
+    atomic_write_text(
+        out / "results.json",
+        json.dumps({"table": result.table, "seconds": result.seconds, "files": files}, indent=2)
+        + "\n",
+    )
+    return result
