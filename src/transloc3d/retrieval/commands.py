@@ -40,9 +40,9 @@ def register(subparsers) -> None:
     b.add_argument("--kind", default="flat", choices=("flat", "ivf", "hnsw"))
     b.add_argument("--nlist", type=int, help="ivf: number of lists (default ~4 sqrt(n))")
     b.add_argument("--nprobe", type=int, default=16, help="ivf: lists searched (default 16)")
-    b.add_argument("--m", type=int, default=32, help="hnsw: links per node (default 32)")
-    b.add_argument("--ef-construction", type=int, default=64, help="hnsw (default 64)")
-    b.add_argument("--ef-search", type=int, default=64, help="hnsw (default 64)")
+    b.add_argument("--m", type=int, default=16, help="hnsw: links per node (default 16)")
+    b.add_argument("--ef-construction", type=int, default=40, help="hnsw (default 40)")
+    b.add_argument("--ef-search", type=int, default=128, help="hnsw (default 128)")
     pre = b.add_argument_group(
         "preprocessing of raw query scans",
         "stored in the index; by default the sequence's sequence.json, else none (then only "

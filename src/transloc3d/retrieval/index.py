@@ -52,17 +52,17 @@ class IndexSpec:
     """Which faiss index and its parameters.
 
     ``ivf``: ``nlist`` lists (default: about 4 sqrt(n) at the first add, at most n / 39),
-    ``nprobe`` searched, trained on at most ``train_size`` entries. ``hnsw``: ``m`` links per
-    node, ``ef_construction`` and ``ef_search`` candidate-list sizes.
+    ``nprobe`` searched, trained on a sample of max(``train_size``, 39 nlist) entries.
+    ``hnsw``: ``m`` links per node, ``ef_construction`` and ``ef_search`` candidate-list sizes.
     """
 
     kind: str = "flat"
     nlist: int | None = None
     nprobe: int = 16
     train_size: int = 100_000
-    m: int = 32
-    ef_construction: int = 64
-    ef_search: int = 64
+    m: int = 16
+    ef_construction: int = 40
+    ef_search: int = 128
     seed: int = 1234
 
     def __post_init__(self) -> None:
@@ -245,9 +245,11 @@ class PlaceIndex:
         quantizer = faiss.IndexFlatL2(d)
         index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_L2)
         rng = np.random.default_rng(spec.seed)
+        # faiss's k-means wants at least 39 points per list; fewer leave lists poorly placed.
+        size = max(spec.train_size, 39 * nlist)
         sample = first
-        if len(first) > spec.train_size:
-            sample = first[np.sort(rng.choice(len(first), spec.train_size, replace=False))]
+        if len(first) > size:
+            sample = first[np.sort(rng.choice(len(first), size, replace=False))]
         index.cp.seed = spec.seed
         index.train(np.ascontiguousarray(sample, dtype=np.float32))
         index.nprobe = spec.nprobe
