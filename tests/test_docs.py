@@ -528,42 +528,7 @@ def test_python_examples_run(page):
 # -- docstrings -----------------------------------------------------------------------------------
 #: Public functions and classes without a docstring when this test was written; reported to be
 #: fixed. New ones fail the test; remove entries here as they get their docstrings.
-KNOWN_MISSING = {
-    "transloc3d.cli.build_parser",
-    "transloc3d.cli.main",
-    "transloc3d.data.protocol.resolve_test_setting",
-    "transloc3d.data.synth.generate.run_names",
-    "transloc3d.modules.segments.inverse_order",
-    "transloc3d.sparse.coords.is_power_of_two",
-    "transloc3d.sparse.nn.ReLU",
-    "transloc3d.train.distributed.launched_by_torchrun",
-    "transloc3d.train.distributed.shutdown_distributed",
-    "transloc3d.train.distributed.barrier",
-    # dataclasses with only the signature @dataclass writes
-    "transloc3d.data.benchmark.Run",
-    "transloc3d.data.layout.TrainingSource",
-    "transloc3d.data.sequences.SequenceResult",
-    "transloc3d.data.synth.city.CityConfig",
-    "transloc3d.data.synth.city.City",
-    "transloc3d.data.synth.generate.SynthConfig",
-    "transloc3d.data.synth.generate.Trajectory",
-    "transloc3d.data.synth.generate.RunStats",
-    "transloc3d.data.synth.generate.SynthResult",
-    "transloc3d.data.synth.sensor.SensorConfig",
-    "transloc3d.train.config.DataConfig",
-    "transloc3d.train.config.SamplerConfig",
-    "transloc3d.train.config.LossConfig",
-    "transloc3d.train.config.MinerConfig",
-    "transloc3d.train.config.OptimConfig",
-    "transloc3d.train.config.ScheduleConfig",
-    "transloc3d.train.config.AugmentConfig",
-    "transloc3d.train.config.ValidationConfig",
-    "transloc3d.train.config.CheckpointConfig",
-    "transloc3d.train.config.MultiStageConfig",
-    "transloc3d.train.config.DistributedConfig",
-    "transloc3d.train.config.TrainConfig",
-    "transloc3d.train.distributed.DistInfo",
-}
+KNOWN_MISSING: set[str] = set()
 
 
 def public_objects_without_docstring() -> set[str]:

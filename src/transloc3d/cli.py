@@ -80,6 +80,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The `transloc3d` argument parser with every stage's subcommands."""
     parser = argparse.ArgumentParser(
         prog="transloc3d",
         description="LiDAR point-cloud place recognition with TransLoc3D (pure PyTorch).",
@@ -95,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the `transloc3d` command line; returns the exit status (2 on a user error)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

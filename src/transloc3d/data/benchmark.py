@@ -75,6 +75,8 @@ class SubmapList:
 
 @dataclass(frozen=True)
 class Run:
+    """One run of a dataset: its training and its test submaps."""
+
     name: str
     train: SubmapList
     test: SubmapList

@@ -87,6 +87,8 @@ RunSpec = str | tuple[int, ...] | tuple[str, ...]
 
 @dataclass(frozen=True)
 class TrainingSource:
+    """One dataset's runs in a training setting, with the regions its submaps must lie outside."""
+
     dataset: str
     runs: RunSpec
     excluded_regions: tuple[Region, ...]

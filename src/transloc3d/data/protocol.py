@@ -535,6 +535,7 @@ def discover_protocols(root: str | os.PathLike) -> list[DatasetProtocol]:
 
 
 def resolve_test_setting(root: Path, name: str) -> TestSetting:
+    """A test set by name: a dataset's own (protocol.json) first, then the built-in ones."""
     for proto in discover_protocols(root):
         for t in proto.tests:
             if t.name == name:

@@ -402,6 +402,8 @@ def window_points(seq: LoadedSequence, scans: list[int], cache: dict) -> np.ndar
 
 @dataclass
 class SequenceResult:
+    """What prepare_sequence wrote: the run folder, submaps, scans read and padded submaps."""
+
     path: Path
     submaps: int
     scans: int

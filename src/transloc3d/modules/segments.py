@@ -28,6 +28,7 @@ def cloud_spans(x: SparseTensor) -> tuple[torch.Tensor | None, list[tuple[int, i
 
 
 def inverse_order(order: torch.Tensor) -> torch.Tensor:
+    """The inverse of a permutation ``order``: ``out[order[i]] = i``."""
     inv = torch.empty_like(order)
     inv[order] = torch.arange(order.numel(), device=order.device)
     return inv

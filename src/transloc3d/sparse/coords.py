@@ -77,6 +77,7 @@ def unpack_keys(keys: torch.Tensor) -> torch.Tensor:
 
 
 def is_power_of_two(n: int) -> bool:
+    """Whether ``n`` is a positive power of two."""
     return n > 0 and n & (n - 1) == 0
 
 

@@ -179,6 +179,8 @@ class BatchNorm(_FeatureWrapper):
 
 
 class ReLU(_FeatureWrapper):
+    """ReLU on the features of a SparseTensor."""
+
     def __init__(self, inplace: bool = False):
         super().__init__(nn.ReLU(inplace=inplace))
 

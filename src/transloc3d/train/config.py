@@ -21,6 +21,8 @@ from transloc3d.utils.io import atomic_write_text
 
 @dataclass(frozen=True)
 class DataConfig:
+    """Where the training data is and how it is split and loaded."""
+
     #: Benchmark root (``--root`` overrides it); relative paths are taken from the working dir.
     root: str = "data"
     #: Training setting: ``baseline``, ``refine`` or a dataset's own (protocol.json) setting.
@@ -36,6 +38,8 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class SamplerConfig:
+    """The positive-pair batches and the dynamic batch size rule."""
+
     batch_size: int = 32
     batch_size_limit: int = 256
     #: The batch grows when the epoch's mean share of active triplets falls below this (0: never).
@@ -45,6 +49,8 @@ class SamplerConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
+    """The loss (a name of transloc3d.train.loss.LOSSES) and its parameters."""
+
     #: A name of ``transloc3d.train.loss.LOSSES``.
     name: str = "triplet"
     margin: float = 0.2
@@ -54,12 +60,16 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class MinerConfig:
+    """The miner of the triplet loss."""
+
     #: A name of ``transloc3d.train.miner.MINERS``.
     name: str = "batch_hard"
 
 
 @dataclass(frozen=True)
 class OptimConfig:
+    """The optimiser."""
+
     name: str = "adam"
     lr: float = 2e-4
     weight_decay: float = 0.0
@@ -67,6 +77,8 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class ScheduleConfig:
+    """Epochs and the step learning-rate schedule."""
+
     epochs: int = 200
     #: MultiStepLR milestones (epochs) and factor.
     milestones: tuple[int, ...] = (80, 120, 160)
@@ -75,6 +87,8 @@ class ScheduleConfig:
 
 @dataclass(frozen=True)
 class AugmentConfig:
+    """The training augmentations of SPEC §3 (see transloc3d.data.augment)."""
+
     enabled: bool = True
     jitter_sigma: float = 0.001
     jitter_clip: float = 0.002
@@ -90,6 +104,8 @@ class AugmentConfig:
 
 @dataclass(frozen=True)
 class ValidationConfig:
+    """Validation on the held-out training runs, which chooses best.pt."""
+
     #: Validate every this many epochs (and after the last); 0: never (best.pt = last).
     every_epochs: int = 1
     #: True-neighbour radius of the validation queries (the protocol's 25 m).
@@ -101,6 +117,8 @@ class ValidationConfig:
 
 @dataclass(frozen=True)
 class CheckpointConfig:
+    """When last.pt is written, and the weights a run starts from."""
+
     #: Also write last.pt every this many steps within an epoch (0: at epoch ends only).
     every_steps: int = 0
     #: A checkpoint whose weights start the run (refinement from a baseline); "" for none.
@@ -109,6 +127,8 @@ class CheckpointConfig:
 
 @dataclass(frozen=True)
 class MultiStageConfig:
+    """Multi-staged backpropagation (large batches in bounded memory)."""
+
     #: Multi-staged backpropagation: embed the batch without a graph, take the loss's gradients
     #: with respect to the embeddings, then re-run forward + backward in chunks of clouds.
     enabled: bool = False
@@ -117,6 +137,8 @@ class MultiStageConfig:
 
 @dataclass(frozen=True)
 class DistributedConfig:
+    """Several processes under torchrun."""
+
     #: Under torchrun: batch statistics of every BatchNorm over all ranks' clouds, as the
     #: reference's SyncBatchNorm (without it each rank normalises its own shard).
     sync_bn: bool = True
@@ -126,6 +148,8 @@ class DistributedConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """The whole training recipe of a run (written into its folder and every checkpoint)."""
+
     #: The model config: the path of a model YAML (relative to this file or the working dir)
     #: or an inline mapping; resolved to a mapping when the config is loaded.
     model: dict = field(default_factory=lambda: {"name": "transloc3d"})

@@ -24,6 +24,8 @@ from torch import nn
 
 @dataclass(frozen=True)
 class DistInfo:
+    """This process's rank, the number of ranks and its local rank on the node."""
+
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
@@ -38,6 +40,7 @@ class DistInfo:
 
 
 def launched_by_torchrun() -> bool:
+    """Whether this process was started by torchrun (RANK and WORLD_SIZE are set)."""
     return "RANK" in os.environ and "WORLD_SIZE" in os.environ
 
 
@@ -58,6 +61,7 @@ def init_distributed(device: str, backend: str = "auto") -> DistInfo:
 
 
 def shutdown_distributed() -> None:
+    """Leave the process group, if this process joined one."""
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
 
@@ -158,5 +162,6 @@ def broadcast_object(obj, src: int = 0):
 
 
 def barrier() -> None:
+    """Wait for every rank (no-op in a plain process)."""
     if dist.is_available() and dist.is_initialized():
         dist.barrier()

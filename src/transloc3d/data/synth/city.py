@@ -33,6 +33,8 @@ BUILDING_TYPES = {
 
 @dataclass
 class CityConfig:
+    """The street grid of the synthetic city and the density of its objects."""
+
     blocks_x: int = 3
     blocks_y: int = 2
     pitch: float = 80.0
@@ -95,6 +97,8 @@ class Primitives:
 
 @dataclass
 class City:
+    """A generated city: its static objects and the route every run drives."""
+
     config: CityConfig
     static: Primitives  # buildings
     trees: list[tuple[float, float, int]]  # x, y, seed: present or not per run

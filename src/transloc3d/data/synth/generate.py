@@ -39,6 +39,8 @@ POINTS = 4096
 
 @dataclass
 class SynthConfig:
+    """Everything that makes a synthetic benchmark: runs, city, sensor, submap cutting, noise."""
+
     name: str = "synthetic"
     runs: int = 5
     test_runs: int = 0  # 0: every run is a test run
@@ -106,6 +108,7 @@ def preset_config(preset: str, seed: int = 0, sensor: str | None = None) -> Synt
 
 
 def run_names(cfg: SynthConfig) -> list[str]:
+    """The names of the runs of a synthetic benchmark: run00, run01, ..."""
     return [f"run{k:02d}" for k in range(cfg.runs)]
 
 
@@ -122,6 +125,8 @@ def _smooth_noise(rng, n: int, step: float, corr: float, sigma: float) -> np.nda
 
 @dataclass
 class Trajectory:
+    """The scan poses of one run."""
+
     arc: np.ndarray  # (S,) metres along the run's own path
     xy: np.ndarray  # (S, 2)
     heading: np.ndarray  # (S,)
@@ -193,6 +198,8 @@ def normalise(points: np.ndarray) -> np.ndarray:
 
 @dataclass
 class RunStats:
+    """Counts and timing of one generated run."""
+
     name: str
     train: int
     test: int
@@ -277,6 +284,8 @@ def test_regions(cfg: SynthConfig) -> tuple[Region, ...]:
 
 @dataclass
 class SynthResult:
+    """What generate wrote: the root, the config and each run's stats."""
+
     root: Path
     config: SynthConfig
     runs: list[RunStats]

@@ -14,6 +14,8 @@ from transloc3d.data.synth.city import Primitives
 
 @dataclass
 class SensorConfig:
+    """The simulated LiDAR: push-broom or rotating, resolution, range, noise and dropouts."""
+
     kind: str = "pushbroom"  # or "rotating"
     height: float = 2.0
     max_range: float = 30.0
