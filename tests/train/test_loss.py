@@ -80,7 +80,7 @@ def test_loss_is_zero_with_a_graph_when_no_triplet_is_active():
     pos = torch.tensor([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]], dtype=torch.bool)
     neg = ~pos & ~torch.eye(4, dtype=torch.bool)
     out = TripletMarginLoss(0.2, True)(emb, pos, neg)
-    assert out.triplets == 4 and out.active == 0 and float(out.loss) == 0.0
+    assert out.triplets == 4 and out.active == 0 and float(out.loss.detach()) == 0.0
     out.loss.backward()
     assert torch.equal(emb.grad, torch.zeros_like(emb))
 
