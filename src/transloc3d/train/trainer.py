@@ -525,11 +525,12 @@ class Trainer:
                     st.epoch_sums["triplets"] += rec.triplets
                     st.epoch_sums["active"] += rec.active
                     st.epoch_steps += 1
-                    self._log(rec.to_dict())
+                    record = rec.to_dict()
+                    self._log(record)
                     self._tb(
                         {
                             "train/loss": rec.loss,
-                            "train/active_share": rec.to_dict()["active_share"],
+                            "train/active_share": record["active_share"],
                             "train/batch_size": rec.batch_size,
                             "train/lr": rec.lr,
                         },
@@ -543,7 +544,7 @@ class Trainer:
                         )
                         bar.set_postfix(
                             loss=f"{rec.loss:.3f}",
-                            active=f"{rec.to_dict()['active_share']:.0%}",
+                            active=f"{record['active_share']:.0%}",
                             bs=rec.batch_size,
                             clouds_s=f"{rec.batch_size / rec.times['total']:.1f}",
                             eta=f"{left * mean / 60:.1f}min",
