@@ -168,10 +168,104 @@ def train_table(payload: dict) -> str:
         )
     if targets:
         lines += ["", "; ".join(targets) + "."]
+    for r in payload["results"]:
+        prof = r.get("profile")
+        if prof and "shares" in prof:
+            sh = prof["shares"]
+            lines += [
+                "",
+                f"Where {r['model']}'s batch-{r['batch']} step goes (one more step under "
+                f"torch.profiler, self CPU time): GEMMs {_pct(sh['gemm'])} %, row gathers and "
+                f"sums {_pct(sh['gather_sum'])} %, batch norm {_pct(sh['batch_norm'])} %, other "
+                f"operators {_pct(sh['other'])} %. The GEMMs alone run at "
+                f"{prof['gemm_pct_of_peak']:.1f} % of the GEMM peak (the step's FLOPs over their "
+                f"time): the step's ceiling were every other operator free; the profiled step "
+                f"reached {prof['step_pct_of_peak']:.1f} %.",
+            ]
     return "\n".join(lines)
 
 
-RENDERERS = {"sparse_conv": sparse_conv_table, "model": model_table, "train": train_table}
+def _mean_sd(st: dict | None) -> str:
+    if not st:
+        return "—"
+    sd = "" if st["std"] is None else f" ± {st['std']:.1f}"
+    rng = "" if st["n"] < 2 else f" ({st['min']:.1f}-{st['max']:.1f})"
+    return f"{st['mean']:.1f}{sd}{rng}"
+
+
+def accuracy_table(payload: dict) -> str:
+    """benchmarks/accuracy.py: test AR@1 per variant over seeds, against the reference."""
+    env = payload["environment"]
+    ds = payload["dataset"]
+    lines = [
+        f"`{env['command']}` — recipe `{payload['recipe']}`, test runs of `{ds['root']}` "
+        f"({ds['test_set']}), torch {env['torch']}, {env['device']}",
+        "",
+        "| variant | overrides | seeds | test AR@1 (mean ± sd, range) | test AR@1% | random "
+        "weights AR@1 | best validation AR@1 | vs " + payload["reference"] + " (spread to "
+        "exceed) | train min/run |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, row in payload["summary"].items():
+        diff = row.get("diff_to_reference")
+        if diff is None:
+            vs = "—"
+        else:
+            spread = row.get("spread_to_exceed")
+            verdict = (
+                "fewer than 3 seeds"
+                if spread is None
+                else f"{spread:.1f}: " + ("exceeds" if row["exceeds_spread"] else "within")
+            )
+            vs = f"{diff:+.1f} ({verdict})"
+        runs = payload["runs"][label].values()
+        minutes = sum(r["seconds"] for r in runs) / len(runs) / 60
+        overrides = " ".join(f"`{o}`" for o in payload["variants"].get(label, [])) or "—"
+        lines.append(
+            f"| {label} | {overrides} | {len(row['seeds'])} | {_mean_sd(row['test_ar_1'])} "
+            f"| {_mean_sd(row['test_ar_1pct'])} | {_mean_sd(row['random_test_ar_1'])} "
+            f"| {_mean_sd(row['val_ar_1_best'])} | {vs} | {minutes:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def first_command_table(payload: dict) -> str:
+    """benchmarks/first_command.py: the README's first command in a fresh clone."""
+    env, demo = payload["environment"], payload.get("demo")
+    readings = payload["summary"]["gemm_peak_readings"]
+    lines = [
+        f"`python benchmarks/first_command.py` (commit {payload['commit'][:8]}, "
+        f"{env['date']}): the first command in a fresh clone on {env.get('cpus')} CPU cores, "
+        f"fp32 GEMM peak {min(readings):.0f}-{max(readings):.0f} GFLOP/s before / after; exit "
+        f"status {payload['returncode']}, **{payload['wall_s'] / 60:.1f} min** wall, peak "
+        f"memory **{payload['peak_rss_tree_mib'] / 1024:.2f} GiB** (all its processes; the "
+        f"largest one {payload['peak_rss_process_mib'] / 1024:.2f} GiB).",
+    ]
+    if demo is None:
+        return "\n".join([*lines, "", "The demo wrote no results.json."])
+    sec = demo["seconds"]
+    stages = [f"setup {payload['setup_s'] / 60:.1f}"]
+    stages += [f"{k} {v / 60:.1f}" for k, v in sec.items() if k != "total"]
+    lines += [
+        "",
+        "Minutes per stage: " + ", ".join(stages) + ".",
+        "",
+        "| model | AR@1 | AR@1% |",
+        "|---|---|---|",
+    ]
+    for label, row in demo["table"].items():
+        cells = ["—" if row[k] is None else f"{row[k]:.1f}" for k in ("ar_1", "ar_1pct")]
+        lines.append(f"| {label} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines)
+
+
+RENDERERS = {
+    "first_command": first_command_table,
+    "sparse_conv": sparse_conv_table,
+    "model": model_table,
+    "train": train_table,
+    "accuracy": accuracy_table,
+}
 
 
 def update_readme(readme: Path) -> None:
@@ -183,7 +277,11 @@ def update_readme(readme: Path) -> None:
     pattern = re.compile(r"(<!-- BEGIN (\w+)[^>]*-->\n)(.*?)(\n<!-- END \2 -->)", re.S)
 
     def render(m: re.Match) -> str:
-        payload = json.loads((RESULTS / f"{m.group(2)}.json").read_text())
+        path = RESULTS / f"{m.group(2)}.json"
+        if not path.is_file():  # not measured yet: the block's text stays
+            print(f"  {m.group(2)}: no {path.name}, block kept")
+            return m.group(0)
+        payload = json.loads(path.read_text())
         return m.group(1) + RENDERERS[payload["benchmark"]](payload) + m.group(4)
 
     atomic_write_text(readme, pattern.sub(render, text))

@@ -179,14 +179,62 @@ def split_times(rec, waited: float, t_call: float, calls: list) -> dict:
     }
 
 
-def run_steps(trainer: Trainer, batches: list[np.ndarray], warmup: int):
+#: Profiler categories of a step's CPU time (self time of the ATen operators).
+OP_CATEGORIES = {
+    "gemm": (
+        "aten::mm",
+        "aten::bmm",
+        "aten::addmm",
+        "aten::addmm_",
+        "aten::baddbmm",
+        "aten::baddbmm_",
+        "aten::addbmm",
+        "aten::addbmm_",
+    ),
+    "gather_sum": (
+        "aten::index_select",
+        "aten::_embedding_bag_forward_only",
+        "aten::_embedding_bag",
+        "aten::_embedding_bag_dense_backward",
+        "aten::index_add_",
+        "aten::scatter_add_",
+        "aten::index_copy_",
+    ),
+    "batch_norm": ("aten::native_batch_norm", "aten::native_batch_norm_backward"),
+}
+
+
+def profile_split(prof) -> dict:
+    """Seconds of self CPU time per :data:`OP_CATEGORIES` (``other``: the rest) and the ten
+    costliest operators."""
+    ops = prof.key_averages()
+    seconds = dict.fromkeys((*OP_CATEGORIES, "other"), 0.0)
+    for e in ops:
+        cat = next((c for c, names in OP_CATEGORIES.items() if e.key in names), "other")
+        seconds[cat] += e.self_cpu_time_total / 1e6
+    top = sorted(ops, key=lambda e: -e.self_cpu_time_total)[:10]
+    return {
+        "seconds": seconds,
+        "top_ops": [[e.key, e.self_cpu_time_total / 1e6, e.count] for e in top],
+    }
+
+
+def run_steps(trainer: Trainer, batches: list[np.ndarray], warmup: int, profile: bool = False):
     """Real steps on the loader of ``batches``; returns (timed steps' (times, clouds, record),
-    the first batch's wait)."""
-    steps, first_wait = [], None
+    the first batch's wait, and with ``profile`` the operator split of one more step)."""
+    steps, first_wait, split = [], None, None
+    if profile:
+        batches = [*batches, batches[-1]]
     with CollateTimer(trainer.device) as timer:
         t_wait = time.perf_counter()
         for k, sb in enumerate(trainer._loader(batches, 0, 0)):
             waited = time.perf_counter() - t_wait
+            if profile and k == len(batches) - 1:
+                # Profiled apart from the timed steps: the profiler slows small operators.
+                with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as p:
+                    trainer._step(sb, waited)
+                split = profile_split(p)
+                break
             timer.calls.clear()
             t_call = time.perf_counter()
             rec = trainer._step(sb, waited)
@@ -202,7 +250,7 @@ def run_steps(trainer: Trainer, batches: list[np.ndarray], warmup: int):
                 + " ".join(f"{p} {times[p]:.3f}" for p in PARTS if times[p] >= 5e-4)
             )
             t_wait = time.perf_counter()
-    return steps, first_wait
+    return steps, first_wait, split
 
 
 def forward_flops(trainer: Trainer, clouds: list[torch.Tensor], chunk: int = 64) -> int:
@@ -243,7 +291,8 @@ def bench_row(args, model: str, batch: int, multistage: bool, chunk: int, warmup
     with tempfile.TemporaryDirectory() as tmp:
         trainer = build_trainer(args, model, multistage, chunk, args.workers, Path(tmp) / "run")
         batches, source = step_batches(trainer, batch, warmup + n)
-        steps, first_wait = run_steps(trainer, batches, warmup)
+        profile = args.device == "cpu" and batch == 32 and not multistage and not args.quick
+        steps, first_wait, split = run_steps(trainer, batches, warmup, profile)
         produce = batch_produce_seconds(trainer, batches, 3)
         flops = [forward_flops(trainer, clouds) for _, clouds, _ in steps]
         params = sum(p.numel() for p in trainer.net.parameters())
@@ -299,6 +348,7 @@ def bench_row(args, model: str, batch: int, multistage: bool, chunk: int, warmup
         "active_share": float(
             np.mean([r.active / r.triplets if r.triplets else 0.0 for r in recs])
         ),
+        "profile": split and (split | {"gflop_per_step": factor * float(np.mean(flops)) / 1e9}),
     }
 
 
@@ -306,6 +356,15 @@ def set_pct(row: dict, peak: float) -> None:
     row["pct_of_gemm_peak"] = 100 * row["gflop_per_s"] / peak
     row["pct_of_gemm_peak_best_step"] = 100 * row["gflop_per_s_best_step"] / peak
     row["network_pct_of_gemm_peak"] = 100 * row["network_gflop_per_s"] / peak
+    prof = row.get("profile")
+    if prof:
+        sec = prof["seconds"]
+        total = sum(sec.values())
+        prof["shares"] = {k: v / total for k, v in sec.items()}
+        # The step's FLOPs are (nearly) all GEMM FLOPs: their rate over the GEMM time alone is
+        # the step's ceiling were every other operator free.
+        prof["gemm_pct_of_peak"] = 100 * prof["gflop_per_step"] / sec["gemm"] / peak
+        prof["step_pct_of_peak"] = 100 * prof["gflop_per_step"] / total / peak
 
 
 def memory_row(args, model: str, batch: int, multistage: bool, chunk: int) -> float | None:

@@ -96,9 +96,8 @@ MINI_SAMPLER = {"batch_size": 2, "batch_size_limit": 2}
 
 
 def _train(out, root, model, epochs, device, progress, preset):
-    from transloc3d.models.checkpoint import read_checkpoint
     from transloc3d.train.config import config_from_mapping
-    from transloc3d.train.trainer import Trainer
+    from transloc3d.train.trainer import Trainer, finished_epochs
 
     recipe = json.loads(json.dumps(DEMO_RECIPE))
     recipe["model"] = {"name": model}
@@ -113,15 +112,13 @@ def _train(out, root, model, epochs, device, progress, preset):
         recipe["validation"]["every_epochs"] = min(recipe["validation"]["every_epochs"], epochs)
     cfg = config_from_mapping(recipe, "the demo's recipe")
     run = out / "runs" / model
-    last = run / "last.pt"
+    done = finished_epochs(run)
     resume = False
-    if last.is_file():
-        ckpt = read_checkpoint(last)
-        done = ckpt.train_state and ckpt.train_state["state"]["epoch"] >= cfg.schedule.epochs
-        if done and (run / "best.pt").is_file():
-            _say(f"{model}: reusing the trained run {run} ({ckpt.step} steps)")
+    if done is not None:
+        if done >= cfg.schedule.epochs and (run / "best.pt").is_file():
+            _say(f"{model}: reusing the trained run {run} ({done} epochs)")
             return run
-        _say(f"{model}: resuming the unfinished run {run} at step {ckpt.step}")
+        _say(f"{model}: resuming the unfinished run {run} after epoch {done}")
         resume = True
     else:
         _say(f"{model}: training for {cfg.schedule.epochs} epochs into {run}")

@@ -580,6 +580,15 @@ class Trainer:
         )
 
 
+def finished_epochs(run_dir: str | Path) -> int | None:
+    """Epochs the run in ``run_dir`` has completed, by its last.pt (None: no last.pt yet)."""
+    last = Path(run_dir) / "last.pt"
+    if not last.is_file():
+        return None
+    ckpt = read_checkpoint(last)
+    return ckpt.train_state["state"]["epoch"] if ckpt.train_state else ckpt.epoch
+
+
 def resume_config(run_dir: str | Path) -> TrainConfig:
     """The training config a run folder's last.pt was written with."""
     ckpt = read_checkpoint(Path(run_dir) / "last.pt")

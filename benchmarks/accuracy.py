@@ -1,0 +1,252 @@
+"""Accuracy studies (issue 15): the paper's ablations, and TransLoc3D against MinkLoc3D.
+
+    python benchmarks/accuracy.py ablations --root DATA --runs DIR [--seeds 0 1 2] [--variants ...]
+    python benchmarks/accuracy.py full --root DATA_FULL --runs DIR
+
+Each (variant, seed) is one ``transloc3d train`` run in its own process, under
+``DIR/STUDY/VARIANT/seedS``, with the study's recipe (``configs/train/*.yaml``) and the variant's
+model overrides; then its ``best.pt`` (chosen on validation) and its ``init.pt`` (the random
+initial weights) are evaluated on the test runs. Finished runs are kept, unfinished ones resumed,
+so the study can be interrupted and rerun, across sessions if need be. After every run the JSON
+(``benchmarks/results/accuracy_STUDY.json``) is rewritten with what is finished; the README's
+table is rendered from it by ``python benchmarks/report.py --readme README.md``.
+
+Studies:
+
+* ``ablations``: Table 4 (w/o ARF, w/o ECA, w/o point-wise reweighting, w/o transformer) and
+  Table 5 (2, 3, 4, 6 branches instead of 5; dilated instead of enlarged kernels) of the paper,
+  and MinkLoc3D beside them, on the ``small`` synthetic preset with the demo's recipe
+  (``configs/train/synthetic_tiny.yaml``), seeds 0, 1, 2 by default. The seed sets the initial
+  weights, the sampler's order and the augmentations; the data stay the same.
+* ``full``: TransLoc3D and MinkLoc3D on the ``full`` preset with ``synthetic_full.yaml``.
+
+Per run the JSON holds the test AR@1 / AR@1% of the trained and random-weight models, the
+validation AR@1 before training and the best during it, steps, epochs and wall seconds; per
+variant the mean, the sample standard deviation and the range over seeds, and the difference of
+the mean test AR@1 to the full model's with the spread it must exceed to count
+(:func:`summarise`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RESULTS, environment, write_json  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs" / "train"
+
+#: Study -> (recipe, dataset test set, default seeds, variants: label -> overrides).
+STUDIES = {
+    "ablations": (
+        CONFIGS / "synthetic_tiny.yaml",
+        "synthetic",
+        [0, 1, 2],
+        {
+            "TransLoc3D": [],
+            "w/o ARF": ["model.arf=false"],
+            "w/o ECA": ["model.eca=false"],
+            "w/o point-wise reweighting": ["model.reweighting=false"],
+            "w/o transformer": ["model.transformer=false"],
+            "2 branches": ["model.branches=2"],
+            "3 branches": ["model.branches=3"],
+            "4 branches": ["model.branches=4"],
+            "6 branches": ["model.branches=6"],
+            "dilated kernels": ["model.dilated=true"],
+            "MinkLoc3D": ["model=minkloc3d"],
+        },
+    ),
+    "full": (
+        CONFIGS / "synthetic_full.yaml",
+        "synthetic",
+        [0],
+        {"TransLoc3D": [], "MinkLoc3D": ["model=minkloc3d"]},
+    ),
+}
+#: The variant every other is compared with.
+REFERENCE = "TransLoc3D"
+
+
+def slug(label: str) -> str:
+    """A folder name for a variant label."""
+    return "".join(c if c.isalnum() else "_" for c in label.lower()).strip("_")
+
+
+def train_run(recipe: Path, root: Path, run: Path, overrides: list[str], seed: int, device: str):
+    """Train (or resume, or keep) one run in a child ``transloc3d train`` process."""
+    from transloc3d.train.trainer import finished_epochs, resume_config
+
+    done = finished_epochs(run)
+    if done is not None:
+        epochs = resume_config(run).schedule.epochs
+        if done >= epochs and (run / "best.pt").is_file():
+            print(f"  {run}: finished ({done} epochs), kept")
+            return
+        cmd = ["--resume", str(run)]
+        print(f"  {run}: resuming after epoch {done}")
+    else:
+        if run.exists():  # made, but killed before its first checkpoint
+            shutil.rmtree(run)
+        run.parent.mkdir(parents=True, exist_ok=True)
+        cmd = ["--config", str(recipe), "--root", str(root), "--out", str(run)]
+        cmd += [*overrides, f"seed={seed}"]
+        print(f"  {run}: training ({' '.join(overrides + [f'seed={seed}'])})")
+    cmd = [sys.executable, "-m", "transloc3d", "train", *cmd, "--device", device, "--no-progress"]
+    subprocess.run(cmd, check=True)
+
+
+def validations(run: Path) -> list[float]:
+    """Validation AR@1 of every validation in the run's log, in order (the first: before
+    training)."""
+    out = []
+    for line in (run / "log.jsonl").read_text().splitlines():
+        rec = json.loads(line)
+        val = rec.get("validation")
+        if val and val.get("ar_1") is not None:
+            out.append(val["ar_1"])
+    return out
+
+
+def run_seconds(run: Path) -> float:
+    """Wall seconds of the run's epochs (resumed parts included, waits between them not)."""
+    total = 0.0
+    for line in (run / "log.jsonl").read_text().splitlines():
+        rec = json.loads(line)
+        if rec.get("type") == "epoch":
+            total += rec.get("seconds", 0.0)
+    return total
+
+
+def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:
+    """The run's figures: test AR@1 / AR@1% of best.pt and init.pt, validations, steps."""
+    from transloc3d.eval.evaluate import evaluate_checkpoints
+
+    ev = evaluate_checkpoints([run / "best.pt", run / "init.pt"], root, [dataset], device=device)
+    trained, initial = (ck.datasets[dataset] for ck in ev.checkpoints)
+    vals = validations(run)
+    best = ev.checkpoints[0]
+    return {
+        "run": str(run),
+        "test_ar_1": trained.ar_1,
+        "test_ar_1pct": trained.ar_1pct,
+        "random_test_ar_1": initial.ar_1,
+        "random_test_ar_1pct": initial.ar_1pct,
+        "val_ar_1_initial": vals[0] if vals else None,
+        "val_ar_1_best": max(vals[1:]) if len(vals) > 1 else None,
+        "best_epoch": best.epoch,
+        "best_step": best.step,
+        "seconds": run_seconds(run),
+        "model_config": best.model_config,
+    }
+
+
+def _stats(values: list[float]) -> dict:
+    return {
+        "mean": statistics.fmean(values),
+        "std": statistics.stdev(values) if len(values) > 1 else None,
+        "min": min(values),
+        "max": max(values),
+        "n": len(values),
+    }
+
+
+def summarise(runs: dict[str, dict[str, dict]]) -> dict[str, dict]:
+    """Per variant: statistics of test AR@1, AR@1% and best validation AR@1 over its seeds, and
+    the mean test AR@1's difference to the reference's. A difference counts (``exceeds_spread``)
+    only when it is larger than the sum of the two sample standard deviations, with at least 3
+    seeds each: under that rule two variants whose seed ranges overlap are never told apart."""
+    out = {}
+    ref = runs.get(REFERENCE, {})
+    ref_ar = [r["test_ar_1"] for r in ref.values()]
+    for label, seeds in runs.items():
+        ar = [r["test_ar_1"] for r in seeds.values()]
+        if not ar:
+            continue
+        row = {
+            "seeds": sorted(int(s) for s in seeds),
+            "test_ar_1": _stats(ar),
+            "test_ar_1pct": _stats([r["test_ar_1pct"] for r in seeds.values()]),
+            "random_test_ar_1": _stats([r["random_test_ar_1"] for r in seeds.values()]),
+        }
+        vals = [r["val_ar_1_best"] for r in seeds.values() if r["val_ar_1_best"] is not None]
+        row["val_ar_1_best"] = _stats(vals) if vals else None
+        if label != REFERENCE and ref_ar:
+            diff = row["test_ar_1"]["mean"] - statistics.fmean(ref_ar)
+            row["diff_to_reference"] = diff
+            enough = len(ar) >= 3 and len(ref_ar) >= 3
+            spread = statistics.stdev(ar) + statistics.stdev(ref_ar) if enough else None
+            row["spread_to_exceed"] = spread
+            row["exceeds_spread"] = None if spread is None else abs(diff) > spread
+        out[label] = row
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("study", choices=sorted(STUDIES))
+    ap.add_argument("--root", type=Path, required=True, help="benchmark root (transloc3d synth)")
+    ap.add_argument("--runs", type=Path, required=True, help="folder for the run folders")
+    ap.add_argument("--seeds", nargs="+", type=int, help="default: the study's")
+    ap.add_argument("--variants", nargs="+", help="labels (default: all of the study's)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument(
+        "--out", type=Path, help="JSON (default benchmarks/results/accuracy_STUDY.json)"
+    )
+    args = ap.parse_args(argv)
+    recipe, dataset, seeds, variants = STUDIES[args.study]
+    seeds = args.seeds or seeds
+    chosen = args.variants or list(variants)
+    unknown = [v for v in chosen if v not in variants]
+    if unknown:
+        ap.error(f"unknown variants {unknown}; the {args.study} study has {list(variants)}")
+    if not args.root.is_dir():
+        ap.error(f"--root {args.root}: no such folder (make one: transloc3d synth --out DIR)")
+    out = args.out or RESULTS / f"accuracy_{args.study}.json"
+    previous = json.loads(out.read_text()) if out.is_file() else {}
+    runs: dict[str, dict[str, dict]] = previous.get("runs", {})
+    started = time.strftime("%Y-%m-%d %H:%M:%S")
+    # Seed-major: every variant gets its first seed before any gets its second.
+    for seed in seeds:
+        for label in chosen:
+            run = args.runs / args.study / slug(label) / f"seed{seed}"
+            print(f"{label}, seed {seed}:")
+            train_run(recipe, args.root, run, variants[label], seed, args.device)
+            runs.setdefault(label, {})[str(seed)] = evaluate_run(
+                run, args.root, dataset, args.device
+            )
+            r = runs[label][str(seed)]
+            print(
+                f"  test AR@1 {r['test_ar_1']:.1f} (random weights {r['random_test_ar_1']:.1f}), "
+                f"best validation AR@1 {r['val_ar_1_best']}, {r['seconds']:.0f} s"
+            )
+            payload = {
+                "benchmark": "accuracy",
+                "study": args.study,
+                "recipe": str(recipe.relative_to(REPO)),
+                "dataset": {"root": str(args.root), "test_set": dataset},
+                "variants": {k: variants[k] for k in variants if k in runs},
+                "reference": REFERENCE,
+                "environment": environment_of(args.device) | {"started": started},
+                "runs": runs,
+                "summary": summarise(runs),
+            }
+            write_json(out, payload)
+    return 0
+
+
+def environment_of(device: str) -> dict:
+    import torch
+
+    return environment(torch.device(device))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
