@@ -45,7 +45,7 @@ fresh process on CPUs, after every timing; there the batches are read in the mai
 (``data.workers=0``) before the measured step, so the worker's memory is not counted.
 
 Also per row: ``first_batch_wait_s``, the wait for the first batch of a new DataLoader (worker
-start + one batch; the trainer makes a loader per epoch, so an epoch pays it once), and
+start + one batch; the trainer keeps its workers for the whole run, so a run pays it once), and
 ``batch_produce_s``, the time the worker spends producing one batch (read + augment), measured
 in the main process on one thread after the timings: the CPU time the worker takes from the
 step on a machine without spare cores, which the wait does not show.
@@ -270,16 +270,14 @@ def forward_flops(trainer: Trainer, clouds: list[torch.Tensor], chunk: int = 64)
 def batch_produce_seconds(trainer: Trainer, batches: list[np.ndarray], reps: int) -> float:
     """Median time of producing one batch (read + augment) as the loader's worker does, on one
     thread in this process."""
-    ds = EpochBatches(
-        trainer.root, trainer.tuples.files, batches, 0, 0, trainer.cfg.seed, trainer.cfg.augment
-    )
+    ds = EpochBatches(trainer.root, trainer.tuples.files, trainer.cfg.seed, trainer.cfg.augment)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as in a DataLoader worker
     try:
         times = []
-        for k in range(min(reps, len(ds))):
+        for k in range(min(reps, len(batches))):
             t = time.perf_counter()
-            ds[k]
+            ds[0, k, batches[k]]
             times.append(time.perf_counter() - t)
     finally:
         torch.set_num_threads(threads)
@@ -532,7 +530,7 @@ def main(argv: list[str] | None = None) -> int:
             "batches_source": "sampler: the sampler's own batches of that size; composed: its "
             f"batches of {PIECE} from successive epochs concatenated and cut (submaps recur)",
             "first_batch_wait_s": "wait for a new DataLoader's first batch (worker start + one "
-            "batch), paid once per epoch",
+            "batch), paid once per run (persistent workers)",
             "batch_produce_s": "one batch's read + augmentation on one thread in the main "
             "process: the worker's CPU time per batch",
             "peak_mem_mib": "what one step adds after warm-up steps, fresh process, data.workers=0",

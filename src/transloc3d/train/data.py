@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
 from transloc3d.data.augment import BatchAugment, CloudAugment
 from transloc3d.data.benchmark import BIN_BYTES, read_bin
@@ -79,45 +79,59 @@ class ShardBatch:
 
 
 class EpochBatches(Dataset):
-    """Item k: this rank's shard of batch ``start + k`` of one epoch, read and augmented."""
+    """Item ``(epoch, number, batch)``: this rank's shard of that batch, read and augmented.
+
+    The batches come in through the keys (from :class:`EpochPlan`), not through the dataset's
+    state, so that one set of persistent DataLoader workers serves every epoch."""
 
     def __init__(
         self,
         root: Path,
         files: list[str],
-        batches: list[np.ndarray],
-        epoch: int,
-        start: int,
         seed: int,
         augment,
         rank: int = 0,
         world_size: int = 1,
     ):
-        self.root, self.files, self.batches = Path(root), files, batches
-        self.epoch, self.start, self.seed = epoch, start, seed
+        self.root, self.files, self.seed = Path(root), files, seed
         self.augment = augmenters(augment) if augment is not None else None
         self.rank, self.world_size = rank, world_size
 
-    def __len__(self) -> int:
-        return len(self.batches) - self.start
-
-    def __getitem__(self, k: int) -> ShardBatch:
-        number = self.start + k
-        batch = self.batches[number]
+    def __getitem__(self, key: tuple[int, int, np.ndarray]) -> ShardBatch:
+        epoch, number, batch = key
         mine = shard(batch, self.rank, self.world_size)
         offset = sum(len(shard(batch, r, self.world_size)) for r in range(self.rank))
         clouds = []
         for j, idx in enumerate(mine):
             pts = torch.from_numpy(read_bin(self.root / self.files[idx])).float()
             if self.augment is not None:
-                pts = self.augment[0](
-                    pts, torch_generator(self.seed, self.epoch, number, offset + j)
-                )
+                pts = self.augment[0](pts, torch_generator(self.seed, epoch, number, offset + j))
             clouds.append(pts)
         if self.augment is not None:
-            g = torch_generator(self.seed, self.epoch, number, BATCH_SLOT)
+            g = torch_generator(self.seed, epoch, number, BATCH_SLOT)
             clouds = self.augment[1](clouds, g)
-        return ShardBatch(self.epoch, number, batch, clouds, offset)
+        return ShardBatch(epoch, number, batch, clouds, offset)
+
+
+class EpochPlan(Sampler):
+    """The keys of :class:`EpochBatches` for one epoch's batches from ``start`` on.
+
+    The DataLoader asks its sampler in the main process, so :meth:`set` moves a loader with
+    persistent workers to the next epoch. Workers made once matter on CPUs: a worker forked per
+    epoch shares the trainer's heap copy-on-write, and the first step after each fork paid for
+    copying it (10-13 s of a TransLoc3D step at batch 32, measured on 2 cores)."""
+
+    def __init__(self):
+        self.keys: list[tuple[int, int, np.ndarray]] = []
+
+    def set(self, batches: list[np.ndarray], epoch: int, start: int = 0) -> None:
+        self.keys = [(epoch, n, batches[n]) for n in range(start, len(batches))]
+
+    def __iter__(self):
+        return iter(self.keys)
+
+    def __len__(self) -> int:
+        return len(self.keys)
 
 
 def identity_collate(item):

@@ -32,7 +32,12 @@ from transloc3d.models.checkpoint import (
 from transloc3d.sparse import collate
 from transloc3d.train import distributed as D
 from transloc3d.train.config import TrainConfig, config_from_mapping
-from transloc3d.train.data import EpochBatches, check_submap_files, identity_collate
+from transloc3d.train.data import (
+    EpochBatches,
+    EpochPlan,
+    check_submap_files,
+    identity_collate,
+)
 from transloc3d.train.loss import build_loss
 from transloc3d.train.multistage import multistage_backward
 from transloc3d.train.sampler import PairBatchSampler, next_batch_size, shard
@@ -130,6 +135,7 @@ class Trainer:
         self._build(ckpt)
         self.log_path = self.out / LOG_FILE
         self.tb = None
+        self._data = self._plan = None
 
     # -- setup ---------------------------------------------------------------------------------
     def _device(self) -> torch.device:
@@ -404,26 +410,34 @@ class Trainer:
 
     # -- the loop ------------------------------------------------------------------------------
     def _loader(self, batches, epoch: int, start: int):
-        ds = EpochBatches(
-            self.root,
-            self.tuples.files,
-            batches,
-            epoch,
-            start,
-            self.cfg.seed,
-            self.cfg.augment,
-            self.dist.rank,
-            self.dist.world_size,
-        )
-        workers = self.cfg.data.workers
-        return torch.utils.data.DataLoader(
-            ds,
-            batch_size=None,
-            shuffle=False,
-            num_workers=workers,
-            collate_fn=identity_collate,
-            prefetch_factor=2 if workers else None,
-        )
+        """The training DataLoader, set to ``batches[start:]`` of ``epoch`` (one loader, and
+        one set of persistent workers, for the whole run)."""
+        if self._data is None:
+            ds = EpochBatches(
+                self.root,
+                self.tuples.files,
+                self.cfg.seed,
+                self.cfg.augment,
+                self.dist.rank,
+                self.dist.world_size,
+            )
+            workers = self.cfg.data.workers
+            self._plan = EpochPlan()
+            self._data = torch.utils.data.DataLoader(
+                ds,
+                batch_size=None,
+                sampler=self._plan,
+                num_workers=workers,
+                collate_fn=identity_collate,
+                prefetch_factor=2 if workers else None,
+                persistent_workers=workers > 0,
+            )
+        self._plan.set(batches, epoch, start)
+        return self._data
+
+    def close(self) -> None:
+        """Stop the data-loader workers (a later :meth:`_loader` starts new ones)."""
+        self._data = None
 
     def _end_epoch(self, epoch_seconds: float) -> dict:
         st, cfg = self.state, self.cfg
@@ -565,6 +579,7 @@ class Trainer:
                     if "validation" in rec_epoch:
                         last_val = rec_epoch["validation"]
         finally:
+            self.close()
             if self.tb is not None:
                 self.tb.close()
         D.barrier()
