@@ -4,9 +4,10 @@
 
 Clones this repository (its committed HEAD) into a new folder, runs the first line of the
 README's first ``bash`` block there (the setup and ``transloc3d demo``) with ``bash -c``, and
-records its wall time, the peak resident memory of its whole process tree (the sum over the
-command's processes: the demo, its data-generation workers and data-loader worker; sampled
-from ``/proc`` every 0.5 s, so Linux only) and the largest single process's, and what the demo
+records its wall time, the peak memory of its whole process tree (the demo, its
+data-generation workers and data-loader worker: the sum of their proportional set sizes, which
+counts a page that a forked worker shares with its parent once; sampled from ``/proc`` every
+0.5 s, so Linux only), the largest single process's resident memory, and what the demo
 wrote in ``out/demo/results.json`` (its table and the seconds of each stage). The fp32 GEMM
 peak is read before and after, as the machine's speed to compare with. Results go to
 ``benchmarks/results/first_command.json``; the README's demo block is rendered from it by
@@ -61,38 +62,44 @@ def _children() -> dict[int, list[int]]:
     return kids
 
 
-def _rss_mib(pid: int) -> float:
+def _memory_mib(pid: int) -> tuple[float, float]:
+    """(RSS, PSS) of a process in MiB; PSS splits the pages it shares (a forked data-loader
+    worker shares most of the trainer's) among their sharers, so PSS adds up over processes."""
+    rss = pss = 0.0
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Rss:"):
+                rss = int(line.split()[1]) / 1024
+            elif line.startswith("Pss:"):
+                pss = int(line.split()[1]) / 1024
     except OSError:
         pass
-    return 0.0
+    return rss, pss
 
 
-def tree_rss_mib(root: int) -> tuple[float, float]:
-    """(sum, max) of the resident memory of ``root`` and all its descendants, MiB."""
+def tree_memory_mib(root: int) -> tuple[float, float, float]:
+    """(sum of PSS, sum of RSS, largest RSS) over ``root`` and all its descendants, MiB."""
     kids, todo, values = _children(), [root], []
     while todo:
         pid = todo.pop()
-        values.append(_rss_mib(pid))
+        values.append(_memory_mib(pid))
         todo += kids.get(pid, [])
-    return sum(values), max(values)
+    return sum(p for _, p in values), sum(r for r, _ in values), max(r for r, _ in values)
 
 
 class MemorySampler(threading.Thread):
-    """Peak of :func:`tree_rss_mib` over the life of a process."""
+    """Peaks of :func:`tree_memory_mib` over the life of a process."""
 
     def __init__(self, pid: int, every: float = 0.5):
         super().__init__(daemon=True)
         self.pid, self.every = pid, every
-        self.peak_sum = self.peak_one = 0.0
+        self.peak_pss = self.peak_sum = self.peak_one = 0.0
         self.done = threading.Event()
 
     def run(self) -> None:
         while not self.done.wait(self.every):
-            total, one = tree_rss_mib(self.pid)
+            pss, total, one = tree_memory_mib(self.pid)
+            self.peak_pss = max(self.peak_pss, pss)
             self.peak_sum, self.peak_one = max(self.peak_sum, total), max(self.peak_one, one)
 
 
@@ -141,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         "clone": str(clone),
         "returncode": rc,
         "wall_s": wall,
+        "peak_pss_tree_mib": sampler.peak_pss,
         "peak_rss_tree_mib": sampler.peak_sum,
         "peak_rss_process_mib": sampler.peak_one,
         "demo": demo,
@@ -154,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     write_json(args.out, payload)
     print(
-        f"rc {rc}, {wall / 60:.1f} min, peak memory {sampler.peak_sum / 1024:.2f} GiB "
+        f"rc {rc}, {wall / 60:.1f} min, peak memory {sampler.peak_pss / 1024:.2f} GiB "
         f"(largest process {sampler.peak_one / 1024:.2f} GiB)"
     )
     return rc

@@ -229,6 +229,22 @@ def accuracy_table(payload: dict) -> str:
     return "\n".join(lines)
 
 
+def _first_command_memory(payload: dict) -> str:
+    one = payload["peak_rss_process_mib"] / 1024
+    pss = payload.get("peak_pss_tree_mib")
+    if pss is not None:
+        return (
+            f"peak memory **{pss / 1024:.2f} GiB** (all its processes, shared pages counted "
+            f"once; the largest process {one:.2f} GiB resident)."
+        )
+    # Results of the first version of the script: resident memory summed over processes.
+    return (
+        f"peak memory at most {payload['peak_rss_tree_mib'] / 1024:.2f} GiB (resident memory "
+        f"summed over its processes, which counts twice the pages the data-loader worker "
+        f"shares with its parent) and at least {one:.2f} GiB (the largest process)."
+    )
+
+
 def first_command_table(payload: dict) -> str:
     """benchmarks/first_command.py: the README's first command in a fresh clone."""
     env, demo = payload["environment"], payload.get("demo")
@@ -237,9 +253,8 @@ def first_command_table(payload: dict) -> str:
         f"`python benchmarks/first_command.py` (commit {payload['commit'][:8]}, "
         f"{env['date']}): the first command in a fresh clone on {env.get('cpus')} CPU cores, "
         f"fp32 GEMM peak {min(readings):.0f}-{max(readings):.0f} GFLOP/s before / after; exit "
-        f"status {payload['returncode']}, **{payload['wall_s'] / 60:.1f} min** wall, peak "
-        f"memory **{payload['peak_rss_tree_mib'] / 1024:.2f} GiB** (all its processes; the "
-        f"largest one {payload['peak_rss_process_mib'] / 1024:.2f} GiB).",
+        f"status {payload['returncode']}, **{payload['wall_s'] / 60:.1f} min** wall, "
+        + _first_command_memory(payload),
     ]
     if demo is None:
         return "\n".join([*lines, "", "The demo wrote no results.json."])

@@ -380,10 +380,17 @@ def test_table_blocks_have_a_renderer_and_results():
         ends = re.findall(r"<!-- END (\w+) -->", text)
         assert begins == ends, f"{page.name}: BEGIN {begins} / END {ends}"
         for name in begins:
-            assert name in report.RENDERERS, f"{page.name}: no renderer for {name}"
-            assert (report.RESULTS / f"{name}.json").is_file(), f"no results/{name}.json"
+            path = report.RESULTS / f"{name}.json"
+            assert path.is_file(), f"{page.name}: block {name} but no results/{name}.json"
+            kind = json.loads(path.read_text())["benchmark"]
+            assert kind in report.RENDERERS, f"{page.name}: no renderer for {name} ({kind})"
             blocks.setdefault(name, []).append(page.name)
-    expected = {"model": ["README.md"], "train": ["README.md"], "sparse_conv": ["engine.md"]}
+    expected = {
+        "first_command": ["README.md"],
+        "model": ["README.md"],
+        "train": ["README.md"],
+        "sparse_conv": ["engine.md"],
+    }
     assert {name: blocks.get(name) for name in expected} == expected
 
 
@@ -391,7 +398,7 @@ def test_the_readme_demo_table_has_the_demo_rows():
     from transloc3d.demo.run import DEMO_MODELS
 
     readme = (REPO / "README.md").read_text()
-    section = readme.split("<!-- demo results -->")[1].split("<!-- end demo results -->")[0]
+    section = readme.split("<!-- BEGIN first_command")[1].split("<!-- END first_command -->")[0]
     rows = re.findall(r"^\| ([^|]+?) \|", section, re.M)
     labels = [f"{m} ({w})" for m in DEMO_MODELS for w in ("trained", "random weights")]
     assert rows[1:] == labels  # rows[0] is the header

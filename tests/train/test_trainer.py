@@ -147,6 +147,22 @@ def test_repo_configs_load():
         assert cfg.model_config.name in ("transloc3d", "minkloc3d")
 
 
+def test_model_overrides_apply_to_a_model_given_by_path_or_name(tmp_path):
+    from pathlib import Path
+
+    from transloc3d.train.config import load_train_config
+
+    tiny = Path(__file__).parents[2] / "configs" / "train" / "synthetic_tiny.yaml"
+    cfg = load_train_config(tiny, ["model.arf=false", "model.branches=3"])
+    m = cfg.model_config
+    assert m.name == "transloc3d" and m.arf is False and m.branches == 3
+    assert m.channels == 64  # the rest from configs/models/transloc3d.yaml
+    cfg = load_train_config(tiny, ["model=minkloc3d", "model.block=eca"])
+    assert cfg.model_config.name == "minkloc3d" and cfg.model_config.block == "eca"
+    with pytest.raises(ValueError, match=r"synthetic_tiny\.yaml.*unknown key 'brnches'"):
+        load_train_config(tiny, ["model.brnches=3"])
+
+
 def test_missing_dataset_is_reported_before_any_work(tmp_path):
     cfg = tiny_config(tmp_path / "nowhere")
     with pytest.raises(FileNotFoundError, match="nowhere"):

@@ -270,7 +270,12 @@ def load_train_config(
         raise ConfigError(f"{where} must be a mapping, got {type(data).__name__}")
     if overrides:
         where = f"{where} (with {' '.join(overrides)})"
-        data = apply_overrides(data, overrides, where)
+        for item in overrides:
+            # model.KEY=VALUE on a model given by name or path: the overrides apply to that
+            # model's config, so the file is read first.
+            if item.startswith("model.") and isinstance(data.get("model"), str):
+                data["model"] = _resolve_model(data["model"], path.parent, where)
+            data = apply_overrides(data, [item], where)
     if root is not None:
         data = apply_overrides(data, [f"data.root={root}"], where)
         data["data"]["root"] = str(root)  # a path is a string, whatever YAML makes of it
