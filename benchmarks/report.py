@@ -274,7 +274,47 @@ def first_command_table(payload: dict) -> str:
     return "\n".join(lines)
 
 
+def _kind_params(kind: str, k: dict) -> str:
+    p = k.get("params", {})
+    if kind == "ivf":
+        return f"nlist {p['nlist']}, nprobe {k['nprobe']}"
+    if kind == "hnsw":
+        return f"m {p['m']}, efC {p['ef_construction']}, efS {k['ef_search']}"
+    return ""
+
+
+def _num(x: float) -> str:
+    return f"{x:.3f}" if x < 1 else f"{x:.2f}" if x < 10 else f"{x:.1f}"
+
+
+def retrieval_table(payload: dict) -> str:
+    """benchmarks/retrieval.py: build, size, single-query latency and top-1 agreement."""
+    env, spread = payload["environment"], payload["spread"]
+    lines = [
+        f"`{env['command']}` — faiss {env['faiss']}, {env['faiss_threads']} threads, "
+        f"{env['date']}; descriptors drawn like those of `{spread['model']}` "
+        f"({spread['trained_steps']} training steps, test AR@1 {spread['ar_1']:.1f} %, "
+        f"within-place spread rho {spread['rho']:.2f})",
+        "",
+        "| entries | kind | parameters | build s | build peak MiB | index MiB "
+        "| median ms/query | top-1 = exact | x exact (mean) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for size in payload["sizes"]:
+        exp = f"10^{len(str(size['size'])) - 1}"
+        for kind, k in size["kinds"].items():
+            lat = k["latency"]
+            speed = k.get("speedup_vs_exact", 1.0)
+            lines.append(
+                f"| {exp} | {kind} | {_kind_params(kind, k)} | {k['build_s']:.2f} "
+                f"| {k['build_peak_mib']:.0f} | {k['index_mib']:.0f} | {_num(lat['median_ms'])} "
+                f"| {100 * k['top1_agreement']:.2f} % | {speed:.1f} |"
+            )
+    return "\n".join(lines)
+
+
 RENDERERS = {
+    "retrieval": retrieval_table,
     "first_command": first_command_table,
     "sparse_conv": sparse_conv_table,
     "model": model_table,

@@ -390,6 +390,7 @@ def test_table_blocks_have_a_renderer_and_results():
         "model": ["README.md"],
         "train": ["README.md"],
         "sparse_conv": ["engine.md"],
+        "retrieval": ["README.md", "place-database.md"],
     }
     assert {name: blocks.get(name) for name in expected} == expected
 
