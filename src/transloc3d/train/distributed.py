@@ -74,13 +74,32 @@ def gather_embeddings(local: torch.Tensor, sizes: list[int]) -> torch.Tensor:
     """
     if not (dist.is_available() and dist.is_initialized()) or len(sizes) == 1:
         return local
-    from torch.distributed.nn.functional import all_gather
-
     width = max(sizes)
     pad = width - local.shape[0]
     padded = torch.cat([local, local.new_zeros(pad, *local.shape[1:])]) if pad else local
-    parts = all_gather(padded)
+    parts = _AllGatherRows.apply(padded)
     return torch.cat([p[:n] for p, n in zip(parts, sizes, strict=True)])
+
+
+class _AllGatherRows(torch.autograd.Function):
+    """Every rank's equally sized tensor, stacked (world, ...), with the gradient flowing back to
+    each rank's own part. Ours because torch.distributed.nn.functional.all_gather is deprecated
+    for a private module; gloo has no reduce-scatter, so the backward all-reduces the whole
+    (small: batch x descriptor) gradient and keeps this rank's slice."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        parts = [torch.empty_like(x) for _ in range(dist.get_world_size())]
+        dist.all_gather(parts, x.contiguous())
+        return torch.stack(parts)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        # Rank r's loss depends on every part: this rank's part gets the sum over ranks. A copy:
+        # the incoming gradient may be shared with other consumers.
+        grad = grad.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(grad, op=dist.ReduceOp.SUM)
+        return grad[dist.get_rank()]
 
 
 def gather_detached(local: torch.Tensor, sizes: list[int]) -> torch.Tensor:
