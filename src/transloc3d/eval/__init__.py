@@ -7,7 +7,7 @@ lazily so that `transloc3d --help` stays fast.
 
 from __future__ import annotations
 
-import importlib
+from transloc3d.utils.lazy import lazy_exports
 
 _EXPORTS = {
     "evaluate_checkpoint": "transloc3d.eval.evaluate",
@@ -23,10 +23,4 @@ _EXPORTS = {
     "RecallResult": "transloc3d.eval.metrics",
     "PairRecall": "transloc3d.eval.metrics",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -2,47 +2,34 @@
 
 >>> model = build_model("configs/models/transloc3d.yaml")   # or a dict, a dataclass, a name
 >>> desc = model.embed([points_a, points_b])                 # (2, 256) descriptors
+
+The names below load lazily (their modules import torch), so that `transloc3d --help`, which
+imports this package's ``commands``, stays fast.
 """
 
-from transloc3d.models.base import PlaceRecognitionNet
-from transloc3d.models.checkpoint import (
-    Checkpoint,
-    CheckpointError,
-    load_model,
-    read_checkpoint,
-    save_checkpoint,
-)
-from transloc3d.models.config import (
-    CONFIGS,
-    MinkLoc3DConfig,
-    ModelConfig,
-    TransLoc3DConfig,
-    config_from_dict,
-    load_config,
-)
-from transloc3d.models.info import count_flops, count_parameters, model_info
-from transloc3d.models.minkloc3d import MinkLoc3D
-from transloc3d.models.registry import MODELS, build_model
-from transloc3d.models.transloc3d import TransLoc3D
+from __future__ import annotations
 
-__all__ = [
-    "CONFIGS",
-    "Checkpoint",
-    "CheckpointError",
-    "MODELS",
-    "MinkLoc3D",
-    "MinkLoc3DConfig",
-    "ModelConfig",
-    "PlaceRecognitionNet",
-    "TransLoc3D",
-    "TransLoc3DConfig",
-    "build_model",
-    "config_from_dict",
-    "count_flops",
-    "count_parameters",
-    "load_config",
-    "load_model",
-    "model_info",
-    "read_checkpoint",
-    "save_checkpoint",
-]
+from transloc3d.utils.lazy import lazy_exports
+
+_EXPORTS = {
+    "PlaceRecognitionNet": "transloc3d.models.base",
+    "Checkpoint": "transloc3d.models.checkpoint",
+    "CheckpointError": "transloc3d.models.checkpoint",
+    "load_model": "transloc3d.models.checkpoint",
+    "read_checkpoint": "transloc3d.models.checkpoint",
+    "save_checkpoint": "transloc3d.models.checkpoint",
+    "CONFIGS": "transloc3d.models.config",
+    "MinkLoc3DConfig": "transloc3d.models.config",
+    "ModelConfig": "transloc3d.models.config",
+    "TransLoc3DConfig": "transloc3d.models.config",
+    "config_from_dict": "transloc3d.models.config",
+    "load_config": "transloc3d.models.config",
+    "count_flops": "transloc3d.models.info",
+    "count_parameters": "transloc3d.models.info",
+    "model_info": "transloc3d.models.info",
+    "MinkLoc3D": "transloc3d.models.minkloc3d",
+    "MODELS": "transloc3d.models.registry",
+    "build_model": "transloc3d.models.registry",
+    "TransLoc3D": "transloc3d.models.transloc3d",
+}
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

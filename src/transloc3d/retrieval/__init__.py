@@ -6,7 +6,7 @@ importable from here; they load lazily so that `transloc3d --help` does not impo
 
 from __future__ import annotations
 
-import importlib
+from transloc3d.utils.lazy import lazy_exports
 
 _EXPORTS = {
     "EntryMeta": "transloc3d.retrieval.index",
@@ -17,10 +17,4 @@ _EXPORTS = {
     "CloudError": "transloc3d.retrieval.recognizer",
     "PlaceRecognizer": "transloc3d.retrieval.recognizer",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)
