@@ -211,6 +211,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--root {args.root}: no such folder (make one: transloc3d synth --out DIR)")
     out = args.out or RESULTS / f"accuracy_{args.study}.json"
     previous = json.loads(out.read_text()) if out.is_file() else {}
+    if previous and previous.get("dataset", {}).get("root") != str(args.root):
+        # A study's rows must share their data: refuse to mix roots in one table.
+        ap.error(
+            f"{out} holds runs on --root {previous['dataset']['root']}; give that root, or "
+            "another --out for a new study"
+        )
     runs: dict[str, dict[str, dict]] = previous.get("runs", {})
     started = time.strftime("%Y-%m-%d %H:%M:%S")
     # Seed-major: every variant gets its first seed before any gets its second.
