@@ -9,7 +9,8 @@ model overrides; then its ``best.pt`` (chosen on validation) and its ``init.pt``
 initial weights) are evaluated on the test runs. Finished runs are kept, unfinished ones resumed,
 so the study can be interrupted and rerun, across sessions if need be. After every run the JSON
 (``benchmarks/results/accuracy_STUDY.json``) is rewritten with what is finished; the README's
-table is rendered from it by ``python benchmarks/report.py --readme README.md``.
+table is rendered from it by ``python benchmarks/report.py --readme README.md``. ``--jobs N``
+trains N runs at once, each with ``threads = cores // N`` (written into its config).
 
 Studies:
 
@@ -31,11 +32,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -198,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", nargs="+", help="labels (default: all of the study's)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument(
+        "--jobs", type=int, default=1, help="trainings at once (each gets cores / jobs threads)"
+    )
+    ap.add_argument(
         "--out", type=Path, help="JSON (default benchmarks/results/accuracy_STUDY.json)"
     )
     args = ap.parse_args(argv)
@@ -207,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [v for v in chosen if v not in variants]
     if unknown:
         ap.error(f"unknown variants {unknown}; the {args.study} study has {list(variants)}")
+    if args.jobs < 1:
+        ap.error(f"--jobs must be at least 1, got {args.jobs}")
     if not args.root.is_dir():
         ap.error(f"--root {args.root}: no such folder (make one: transloc3d synth --out DIR)")
     out = args.out or RESULTS / f"accuracy_{args.study}.json"
@@ -219,19 +228,23 @@ def main(argv: list[str] | None = None) -> int:
         )
     runs: dict[str, dict[str, dict]] = previous.get("runs", {})
     started = time.strftime("%Y-%m-%d %H:%M:%S")
-    # Seed-major: every variant gets its first seed before any gets its second.
-    for seed in seeds:
-        for label in chosen:
-            run = args.runs / args.study / slug(label) / f"seed{seed}"
-            print(f"{label}, seed {seed}:")
-            train_run(recipe, args.root, run, variants[label], seed, args.device)
-            runs.setdefault(label, {})[str(seed)] = evaluate_run(
+    # With several jobs each training gets its share of the cores (recorded in its config).
+    extra = [f"threads={max(1, (os.cpu_count() or 1) // args.jobs)}"] if args.jobs > 1 else []
+    lock = threading.Lock()
+
+    def one(seed: int, label: str) -> None:
+        run = args.runs / args.study / slug(label) / f"seed{seed}"
+        print(f"{label}, seed {seed}:", flush=True)
+        train_run(recipe, args.root, run, [*variants[label], *extra], seed, args.device)
+        with lock:  # one evaluation at a time, one writer of the JSON
+            r = runs.setdefault(label, {})[str(seed)] = evaluate_run(
                 run, args.root, dataset, args.device
             )
-            r = runs[label][str(seed)]
             print(
-                f"  test AR@1 {r['test_ar_1']:.1f} (random weights {r['random_test_ar_1']:.1f}), "
-                f"best validation AR@1 {r['val_ar_1_best']}, {r['seconds']:.0f} s"
+                f"  {label}, seed {seed}: test AR@1 {r['test_ar_1']:.1f} (random weights "
+                f"{r['random_test_ar_1']:.1f}), best validation AR@1 {r['val_ar_1_best']}, "
+                f"{r['seconds']:.0f} s",
+                flush=True,
             )
             payload = {
                 "benchmark": "accuracy",
@@ -245,6 +258,12 @@ def main(argv: list[str] | None = None) -> int:
                 "summary": summarise(runs),
             }
             write_json(out, payload)
+
+    # Seed-major: every variant gets its first seed before any gets its second.
+    order = [(seed, label) for seed in seeds for label in chosen]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        for future in [pool.submit(one, *job) for job in order]:
+            future.result()
     return 0
 
 

@@ -59,3 +59,56 @@ def test_variant_folders_are_distinct():
         labels = list(study[3])
         assert len({accuracy.slug(v) for v in labels}) == len(labels)
         assert accuracy.REFERENCE in labels
+
+
+def test_study_runs_every_job_once_and_writes_its_json(tmp_path, monkeypatch):
+    """main() with 2 jobs, the training and evaluation replaced by recorders: every (variant,
+    seed) once, the threads share passed to new runs, one JSON with every run and summary."""
+    import json
+    import threading
+
+    calls, lock = [], threading.Lock()
+
+    def fake_train(recipe, root, run, overrides, seed, device):
+        with lock:
+            calls.append((run.parent.name, seed, tuple(overrides)))
+
+    def fake_eval(run, root, dataset, device):
+        seed = int(run.name.removeprefix("seed"))
+        ar = {"transloc3d": 50.0, "w_o_arf": 40.0}[run.parent.name] + seed
+        return {
+            "run": str(run),
+            "test_ar_1": ar,
+            "test_ar_1pct": ar,
+            "random_test_ar_1": 10.0,
+            "random_test_ar_1pct": 10.0,
+            "val_ar_1_initial": 20.0,
+            "val_ar_1_best": ar + 1,
+            "best_epoch": 1,
+            "best_step": 1,
+            "seconds": 60.0,
+            "model_config": {},
+        }
+
+    monkeypatch.setattr(accuracy, "train_run", fake_train)
+    monkeypatch.setattr(accuracy, "evaluate_run", fake_eval)
+    monkeypatch.setattr(accuracy.os, "cpu_count", lambda: 4)
+    out = tmp_path / "study.json"
+    argv = ["ablations", "--root", str(tmp_path), "--runs", str(tmp_path / "runs")]
+    argv += ["--variants", "TransLoc3D", "w/o ARF", "--seeds", "0", "1", "2", "--jobs", "2"]
+    assert accuracy.main([*argv, "--out", str(out)]) == 0
+    assert sorted((v, s) for v, s, _ in calls) == [
+        (v, s) for v in ("transloc3d", "w_o_arf") for s in (0, 1, 2)
+    ]
+    assert {o for _, _, o in calls} == {("threads=2",), ("model.arf=false", "threads=2")}
+    data = json.loads(out.read_text())
+    assert sorted(data["runs"]) == ["TransLoc3D", "w/o ARF"]
+    assert sorted(data["runs"]["w/o ARF"]) == ["0", "1", "2"]
+    assert data["summary"]["w/o ARF"]["diff_to_reference"] == pytest.approx(-10.0)
+    assert data["summary"]["w/o ARF"]["exceeds_spread"] is True  # sds 1 + 1 < 10
+    # Another root is refused for the same JSON.
+    other = tmp_path / "other"
+    other.mkdir()
+    argv[2] = str(other)
+    with pytest.raises(SystemExit):
+        accuracy.main([*argv, "--out", str(out)])
