@@ -148,6 +148,7 @@ def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:
         "best_epoch": best.epoch,
         "best_step": best.step,
         "seconds": run_seconds(run),
+        "threads": (best.run_config or {}).get("threads"),
         "model_config": best.model_config,
     }
 

@@ -203,7 +203,7 @@ def accuracy_table(payload: dict) -> str:
         "",
         "| variant | overrides | seeds | test AR@1 (mean ± sd, range) | test AR@1% | random "
         "weights AR@1 | best validation AR@1 | vs " + payload["reference"] + " (spread to "
-        "exceed) | train min/run |",
+        "exceed) | training min/run (epochs) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, row in payload["summary"].items():
