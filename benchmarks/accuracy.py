@@ -42,6 +42,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import torch
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, environment, write_json  # noqa: E402
 
@@ -228,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             "another --out for a new study"
         )
     runs: dict[str, dict[str, dict]] = previous.get("runs", {})
-    started = time.strftime("%Y-%m-%d %H:%M:%S")
+    env = environment(torch.device(args.device)) | {"started": time.strftime("%Y-%m-%d %H:%M:%S")}
     # With several jobs each training gets its share of the cores (recorded in its config).
     extra = [f"threads={max(1, (os.cpu_count() or 1) // args.jobs)}"] if args.jobs > 1 else []
     lock = threading.Lock()
@@ -254,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
                 "dataset": {"root": str(args.root), "test_set": dataset},
                 "variants": {k: variants[k] for k in variants if k in runs},
                 "reference": REFERENCE,
-                "environment": environment_of(args.device) | {"started": started},
+                "environment": env,
                 "runs": runs,
                 "summary": summarise(runs),
             }
@@ -266,12 +268,6 @@ def main(argv: list[str] | None = None) -> int:
         for future in [pool.submit(one, *job) for job in order]:
             future.result()
     return 0
-
-
-def environment_of(device: str) -> dict:
-    import torch
-
-    return environment(torch.device(device))
 
 
 if __name__ == "__main__":

@@ -117,8 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
     ).stdout.strip()
     subprocess.run(["git", "clone", "--quiet", str(REPO), str(clone)], check=True)
-    # The shared data folder sits beside the repository; the demo does not need it, but a clone
-    # elsewhere would lack it for anything that does.
+    # Nothing of this checkout's activated virtual environment may leak into the clone's setup.
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env["PATH"] = os.pathsep.join(
         p for p in env.get("PATH", "").split(os.pathsep) if not p.startswith(str(REPO))
