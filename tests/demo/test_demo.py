@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 import yaml
 
-from transloc3d.demo.run import DEMO_RECIPE, run_demo
+from transloc3d.demo.run import DEMO_EPOCHS, DEMO_RECIPE, run_demo, shortened_schedule
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -19,6 +20,22 @@ def test_recipe_is_the_synthetic_tiny_config():
                 assert cfg[section][key] == v, f"{section}.{key}"
         else:
             assert cfg[section] == value, section
+
+
+def test_shortened_schedule_keeps_the_milestones_in_proportion():
+    recipe = {"epochs": 30, "milestones": [20], "gamma": 0.1}
+    assert shortened_schedule(recipe, 30) == recipe
+    assert shortened_schedule(recipe, 20) == {"epochs": 20, "milestones": [13], "gamma": 0.1}
+    # 2/3 of 2 epochs rounds to 1; of 1 epoch the drop would come at the end: none.
+    assert shortened_schedule(recipe, 2)["milestones"] == [1]
+    assert shortened_schedule(recipe, 1)["milestones"] == []
+    # Milestones that meet after rounding become one.
+    three = {"epochs": 200, "milestones": [80, 120, 160], "gamma": 0.1}
+    assert shortened_schedule(three, 5)["milestones"] == [2, 3, 4]
+    assert shortened_schedule(three, 3)["milestones"] == [1, 2]
+    with pytest.raises(ValueError, match="at least 1"):
+        shortened_schedule(recipe, 0)
+    assert DEMO_EPOCHS == 20 and DEMO_RECIPE["schedule"]["epochs"] == 30
 
 
 def test_demo_on_mini_then_rerun_reuses_everything(tmp_path, capsys):

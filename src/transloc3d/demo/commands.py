@@ -8,6 +8,8 @@ from pathlib import Path
 
 def register(subparsers) -> None:
     """Add this stage's subcommands to the `transloc3d` parser."""
+    from transloc3d.demo.run import DEMO_EPOCHS  # light: the heavy imports are in run_demo
+
     p = subparsers.add_parser(
         "demo",
         help="synthetic data -> train TransLoc3D and MinkLoc3D -> evaluate -> table and pictures",
@@ -18,7 +20,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder (default out/demo)")
     p.add_argument("--preset", default="small", choices=("mini", "small"), help="synthetic preset")
-    p.add_argument("--epochs", type=int, help="training epochs (default: the recipe's)")
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=DEMO_EPOCHS,
+        help=f"training epochs of both models (default {DEMO_EPOCHS}; the recipe's full "
+        "schedule is 30, its learning-rate drop kept in proportion)",
+    )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_demo)

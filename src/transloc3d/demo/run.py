@@ -4,7 +4,8 @@ Steps, each reused when already done (an interrupted demo goes on where it stopp
 
 1. the ``small`` synthetic benchmark under ``OUT/data`` (generated once);
 2. TransLoc3D and MinkLoc3D trained with the same recipe (:data:`DEMO_RECIPE`, the one in
-   ``configs/train/synthetic_tiny.yaml``) for the same number of epochs, under ``OUT/runs``;
+   ``configs/train/synthetic_tiny.yaml``) for the same number of epochs (:data:`DEMO_EPOCHS`
+   unless told otherwise, the recipe's schedule shortened in proportion), under ``OUT/runs``;
    an unfinished run is resumed, a finished one kept;
 3. both trained models and their random initial weights (``init.pt``) evaluated under the
    benchmark protocol on the test runs;
@@ -41,6 +42,11 @@ DEMO_RECIPE = {
     "checkpoint": {"every_steps": 10},
     "seed": 0,
 }
+
+#: The demo's epochs: the recipe's 30 shortened to 20 (its learning-rate drop moved from epoch
+#: 20 to 13) so that the first command, setup included, fits 15 minutes on a 2-core CPU. The
+#: recipe's own 30 epochs (``--epochs 30``) are what the ablation study trains.
+DEMO_EPOCHS = 20
 
 #: The two models compared, by label.
 DEMO_MODELS = {"TransLoc3D": "transloc3d", "MinkLoc3D": "minkloc3d"}
@@ -95,6 +101,17 @@ def _dataset(out: Path, preset: str) -> Path:
 MINI_SAMPLER = {"batch_size": 2, "batch_size_limit": 2}
 
 
+def shortened_schedule(schedule: dict, epochs: int) -> dict:
+    """``schedule`` ({"epochs", "milestones", "gamma"}) run over ``epochs`` instead: each
+    learning-rate milestone keeps its place as a fraction of the run (those that would fall on
+    or after the last epoch are dropped)."""
+    if epochs < 1:
+        raise ValueError(f"epochs must be at least 1 (got {epochs})")
+    scale = epochs / schedule["epochs"]
+    milestones = sorted({max(1, round(m * scale)) for m in schedule["milestones"]})
+    return {**schedule, "epochs": epochs, "milestones": [m for m in milestones if m < epochs]}
+
+
 def _train(out, root, model, epochs, device, progress, preset):
     from transloc3d.train.config import config_from_mapping
     from transloc3d.train.trainer import Trainer, finished_epochs
@@ -105,11 +122,8 @@ def _train(out, root, model, epochs, device, progress, preset):
     recipe["device"] = device
     if preset == "mini":
         recipe["sampler"].update(MINI_SAMPLER)
-    if epochs is not None:
-        recipe["schedule"]["epochs"] = epochs
-        milestones = recipe["schedule"]["milestones"]
-        recipe["schedule"]["milestones"] = [m for m in milestones if m < epochs]
-        recipe["validation"]["every_epochs"] = min(recipe["validation"]["every_epochs"], epochs)
+    recipe["schedule"] = shortened_schedule(recipe["schedule"], epochs)
+    recipe["validation"]["every_epochs"] = min(recipe["validation"]["every_epochs"], epochs)
     cfg = config_from_mapping(recipe, "the demo's recipe")
     run = out / "runs" / model
     done = finished_epochs(run)
@@ -138,7 +152,7 @@ def run_demo(
     out: str | Path = "out/demo",
     *,
     preset: str = "small",
-    epochs: int | None = None,
+    epochs: int = DEMO_EPOCHS,
     device: str = "cpu",
     progress: bool = True,
 ) -> DemoResult:
