@@ -280,10 +280,11 @@ def test_the_pages_have_command_lines():
         assert name in pages, f"no command line found in {name}"
     assert len(COMMANDS) >= 40
     readme = (REPO / "README.md").read_text()
-    # .ci/run installs as the README's first command does, then runs its second command.
+    # .ci/run installs as the README's first command does (bytecode compiled), then runs its
+    # second command.
     setup = (
         "python3 -m venv .venv && . .venv/bin/activate && "
-        'pip install -c constraints.txt -e ".[test]" && transloc3d demo'
+        'pip install --no-compile -c constraints.txt -e ".[test]" && transloc3d demo'
     )
     assert f"```bash\n{setup}\n```" in readme
     assert "```bash\n. .venv/bin/activate && python -m pytest -q\n```" in readme

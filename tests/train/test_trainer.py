@@ -56,6 +56,22 @@ def test_max_steps_then_resume_equals_uninterrupted(tiny_root, tmp_path):
     assert steps == sorted(set(steps))  # no step logged twice after the resume
 
 
+def test_resume_with_a_longer_schedule_follows_the_new_milestones(tiny_root, tmp_path):
+    """A finished run extended with other milestones and gamma steps as if trained so from the
+    start: the scheduler saved in last.pt does not override the config."""
+    long = tiny_config(tiny_root, schedule={"epochs": 3, "milestones": [2], "gamma": 0.25})
+    Trainer(long, tmp_path / "long", progress=False).fit()
+    short = tiny_config(tiny_root, schedule={"epochs": 1, "milestones": [], "gamma": 0.5})
+    Trainer(short, tmp_path / "extended", progress=False).fit()
+    Trainer(long, tmp_path / "extended", resume=True, progress=False).fit()
+    a, b = _weights(tmp_path / "long" / "last.pt"), _weights(tmp_path / "extended" / "last.pt")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    log = (tmp_path / "extended" / "log.jsonl").read_text().splitlines()
+    lrs = [json.loads(x)["lr"] for x in log if json.loads(x)["type"] == "epoch"]
+    assert lrs == [1e-3, 2.5e-4, 2.5e-4]
+
+
 def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(tiny_root, tmp_path):
     """A run killed with SIGKILL mid-epoch and resumed ends with the same weights."""
     import os

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -245,11 +246,33 @@ class Trainer:
             ts = ckpt.train_state
             self.optim.load_state_dict(ts["optimizer"])
             self.sched.load_state_dict(ts["scheduler"])
+            self._follow_config_schedule()
             if ts.get("scaler"):
                 self.scaler.load_state_dict(ts["scaler"])
             self.state = TrainState(**ts["state"])
             torch.set_rng_state(ts["torch_rng"])
             self.resumed_from = ckpt.step
+
+    def _follow_config_schedule(self) -> None:
+        """After a resume, the config's schedule rules, not the one saved in last.pt.
+
+        A scheduler's state_dict carries its milestones and gamma, so a run resumed with a
+        changed ``schedule`` or ``optim.lr`` (one extended to more epochs, say) would silently
+        keep the old ones. Here the learning rate is recomputed for the epochs already done, in
+        the order MultiStepLR multiplies (bit-identical when nothing changed).
+        """
+        s, lr0 = self.cfg.schedule, self.cfg.optim.lr
+        milestones = Counter(s.milestones)
+        lr = lr0
+        for m in sorted(milestones):
+            if m <= self.sched.last_epoch:
+                lr = lr * s.gamma ** milestones[m]
+        self.sched.milestones = milestones
+        self.sched.gamma = s.gamma
+        self.sched.base_lrs = [lr0] * len(self.optim.param_groups)
+        for group in self.optim.param_groups:
+            group["initial_lr"], group["lr"] = lr0, lr
+        self.sched._last_lr = [lr] * len(self.optim.param_groups)
 
     # -- checkpoints and logs ------------------------------------------------------------------
     def _train_state(self) -> dict:
