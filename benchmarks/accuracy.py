@@ -88,16 +88,16 @@ def slug(label: str) -> str:
 
 def train_run(recipe: Path, root: Path, run: Path, overrides: list[str], seed: int, device: str):
     """Train (or resume, or keep) one run in a child ``transloc3d train`` process."""
-    from transloc3d.train.trainer import finished_epochs, resume_config
+    from transloc3d.train.trainer import run_progress
 
-    done = finished_epochs(run)
-    if done is not None:
-        epochs = resume_config(run).schedule.epochs
-        if done >= epochs and (run / "best.pt").is_file():
-            print(f"  {run}: finished ({done} epochs), kept")
+    progress = run_progress(run)
+    if progress is not None:
+        if progress.done() and (run / "best.pt").is_file():
+            how = ", converged" if progress.converged else ""
+            print(f"  {run}: finished ({progress.epochs} epochs{how}), kept")
             return
         cmd = ["--resume", str(run)]
-        print(f"  {run}: resuming after epoch {done}")
+        print(f"  {run}: resuming after epoch {progress.epochs}")
     else:
         if run.exists():  # made, but killed before its first checkpoint
             shutil.rmtree(run)

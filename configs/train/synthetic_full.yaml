@@ -1,6 +1,7 @@
 # The paper's recipe on the `full` synthetic preset (transloc3d synth --out data --preset full:
 # 24 runs, 23 of them training runs, ~4.9 k training submaps), the largest setting 2 CPU cores
-# allow in a day: 40 epochs (x0.1 at 25 and 35), batches growing from 32 to at most 64.
+# allow in a day: at most 40 epochs (x0.1 at 25 and 35), batches growing from 32 to at most 64,
+# ended early once validation has not improved for 5 validations (10 epochs) in a row.
 # It resumes: transloc3d train --resume RUN_DIR.
 model: ../models/transloc3d.yaml
 data:
@@ -14,6 +15,6 @@ miner: {name: batch_hard}
 optim: {name: adam, lr: 2.0e-4, weight_decay: 0.0}
 schedule: {epochs: 40, milestones: [25, 35], gamma: 0.1}
 augment: {enabled: true}
-validation: {every_epochs: 2, metric: ar_1}
+validation: {every_epochs: 2, metric: ar_1, patience: 5}
 checkpoint: {every_steps: 50}
 seed: 0

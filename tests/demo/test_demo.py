@@ -35,7 +35,8 @@ def test_shortened_schedule_keeps_the_milestones_in_proportion():
     assert shortened_schedule(three, 3)["milestones"] == [1, 2]
     with pytest.raises(ValueError, match="at least 1"):
         shortened_schedule(recipe, 0)
-    assert DEMO_EPOCHS == 20 and DEMO_RECIPE["schedule"]["epochs"] == 30
+    assert DEMO_EPOCHS == 15 and DEMO_RECIPE["schedule"]["epochs"] == 30
+    assert shortened_schedule(recipe, DEMO_EPOCHS)["milestones"] == [10]
 
 
 def test_demo_on_mini_then_rerun_reuses_everything(tmp_path, capsys):

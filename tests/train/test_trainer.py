@@ -72,6 +72,34 @@ def test_resume_with_a_longer_schedule_follows_the_new_milestones(tiny_root, tmp
     assert lrs == [1e-3, 2.5e-4, 2.5e-4]
 
 
+def test_patience_ends_the_run_when_validation_stops_improving(tiny_root, tmp_path, monkeypatch):
+    """Validation scores scripted: the best at epoch 2, then two without a new best (one a tie):
+    with patience 2 the run ends after epoch 4 of 8, converged, and stays ended on a resume."""
+    from transloc3d.train.trainer import run_progress
+
+    scores = iter([10.0, 20.0, 30.0, 25.0, 30.0, 99.0, 99.0, 99.0, 99.0])
+    monkeypatch.setattr(Trainer, "validate", lambda self: {"ar_1": next(scores), "ar_1pct": 0.0})
+    cfg = tiny_config(
+        tiny_root, schedule={"epochs": 8}, validation={"every_epochs": 1, "patience": 2}
+    )
+    run = tmp_path / "run"
+    summary = Trainer(cfg, run, progress=False).fit()
+    assert summary.converged and summary.finished
+    assert summary.epochs == 4 and summary.best_epoch == 2 and summary.best_metric == 30.0
+    assert read_checkpoint(run / "best.pt").epoch == 2
+    progress = run_progress(run)
+    assert (progress.epochs, progress.planned, progress.converged) == (4, 8, True)
+    assert progress.done() and progress.done(100)
+    again = Trainer(cfg, run, resume=True, progress=False).fit()
+    assert again.converged and again.epochs == 4 and again.steps == summary.steps
+    # Without patience the same scores run all 8 epochs.
+    scores = iter([10.0, 20.0, 30.0, 25.0, 30.0, 99.0, 99.0, 99.0, 99.0])
+    plain = tiny_config(tiny_root, schedule={"epochs": 8})
+    full = Trainer(plain, tmp_path / "plain", progress=False).fit()
+    assert not full.converged and full.epochs == 8 and full.best_epoch == 5
+    assert run_progress(tmp_path / "plain").done() and not run_progress(tmp_path / "plain").done(9)
+
+
 def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(tiny_root, tmp_path):
     """A run killed with SIGKILL mid-epoch and resumed ends with the same weights."""
     import os

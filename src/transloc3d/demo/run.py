@@ -43,10 +43,11 @@ DEMO_RECIPE = {
     "seed": 0,
 }
 
-#: The demo's epochs: the recipe's 30 shortened to 20 (its learning-rate drop moved from epoch
-#: 20 to 13) so that the first command, setup included, fits 15 minutes on a 2-core CPU. The
+#: The demo's epochs: the recipe's 30 halved (its learning-rate drop moved from epoch 20 to 10)
+#: so that the first command, setup included, fits 15 minutes on a slow 2-core CPU (at 20
+#: epochs it took 15.3 and 16.1 minutes on a host whose fp32 GEMM peak read 130 GFLOP/s). The
 #: recipe's own 30 epochs (``--epochs 30``) are what the ablation study trains.
-DEMO_EPOCHS = 20
+DEMO_EPOCHS = 15
 
 #: The two models compared, by label.
 DEMO_MODELS = {"TransLoc3D": "transloc3d", "MinkLoc3D": "minkloc3d"}
@@ -114,7 +115,7 @@ def shortened_schedule(schedule: dict, epochs: int) -> dict:
 
 def _train(out, root, model, epochs, device, progress, preset):
     from transloc3d.train.config import config_from_mapping
-    from transloc3d.train.trainer import Trainer, finished_epochs
+    from transloc3d.train.trainer import Trainer, run_progress
 
     recipe = json.loads(json.dumps(DEMO_RECIPE))
     recipe["model"] = {"name": model}
@@ -126,10 +127,11 @@ def _train(out, root, model, epochs, device, progress, preset):
     recipe["validation"]["every_epochs"] = min(recipe["validation"]["every_epochs"], epochs)
     cfg = config_from_mapping(recipe, "the demo's recipe")
     run = out / "runs" / model
-    done = finished_epochs(run)
+    progress_so_far = run_progress(run)
     resume = False
-    if done is not None:
-        if done >= cfg.schedule.epochs and (run / "best.pt").is_file():
+    if progress_so_far is not None:
+        done = progress_so_far.epochs
+        if progress_so_far.done(cfg.schedule.epochs) and (run / "best.pt").is_file():
             _say(f"{model}: reusing the trained run {run} ({done} epochs)")
             return run
         _say(f"{model}: resuming the unfinished run {run} after epoch {done}")

@@ -69,7 +69,10 @@ def _report(s) -> None:
     def fmt(v):
         return "-" if v is None else f"{v:.1f}"
 
-    state = "finished" if s.finished else "stopped (resume with --resume)"
+    if s.converged:
+        state = "converged (validation.patience validations without a new best)"
+    else:
+        state = "finished" if s.finished else "stopped (resume with --resume)"
     print(f"{s.out_dir}: {state} after {s.steps} steps, {s.epochs} epochs")
     if s.initial_validation:
         iv = s.initial_validation

@@ -113,6 +113,10 @@ class ValidationConfig:
     batch_size: int = 16
     #: ``ar_1`` or ``ar_1pct``: the figure that chooses best.pt.
     metric: str = "ar_1"
+    #: Early stopping: the run ends, converged, after this many validations in a row without a
+    #: new best (0: never; the schedule's epochs run out first). With a step schedule, make it
+    #: longer than the gap between milestones, or a plateau before a drop ends the run.
+    patience: int = 0
 
 
 @dataclass(frozen=True)

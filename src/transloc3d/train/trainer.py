@@ -59,6 +59,9 @@ class TrainState:
     batch_size: int = 32
     best_metric: float | None = None
     best_epoch: int | None = None
+    #: Validations since the best one, and whether they reached ``validation.patience``.
+    stale_validations: int = 0
+    converged: bool = False
     #: Sums over the epoch's steps so far: loss, triplets, active triplets, steps.
     epoch_sums: dict = field(default_factory=lambda: {"loss": 0.0, "triplets": 0, "active": 0})
     epoch_steps: int = 0
@@ -101,7 +104,10 @@ class TrainSummary:
     #: Validation of the weights before training and of the last epoch (RecallResult dicts).
     initial_validation: dict | None
     last_validation: dict | None
+    #: The schedule's epochs ran out, or the run converged.
     finished: bool
+    #: Stopped early: ``validation.patience`` validations without a new best.
+    converged: bool = False
 
 
 def _sync(device: torch.device) -> None:
@@ -496,7 +502,14 @@ class Trainer:
             record["validation"] = {k: val[k] for k in ("ar_1", "ar_1pct")} if val else None
             if metric is not None and (st.best_metric is None or metric > st.best_metric):
                 st.best_metric, st.best_epoch = metric, st.epoch
+                st.stale_validations = 0
                 self._save("best.pt", {"validation": val}, with_state=False)
+            elif metric is not None:
+                st.stale_validations += 1
+            patience = cfg.validation.patience
+            if patience and st.stale_validations >= patience and st.epoch < cfg.schedule.epochs:
+                st.converged = True
+                record["converged"] = True
             self._tb({f"val/{k}": record["validation"][k] for k in ("ar_1", "ar_1pct")}, st.step)
         st.epoch_sums = {"loss": 0.0, "triplets": 0, "active": 0}
         st.epoch_steps = 0
@@ -532,7 +545,7 @@ class Trainer:
         step_times: list[float] = []
         stopped = False
         try:
-            while st.epoch < epochs and not stopped:
+            while st.epoch < epochs and not stopped and not st.converged:
                 self.sampler.batch_size = st.batch_size
                 batches = self.sampler.epoch_batches(st.epoch)
                 if not batches:
@@ -614,17 +627,40 @@ class Trainer:
             st.best_epoch,
             initial,
             last_val,
-            st.epoch >= epochs,
+            st.epoch >= epochs or st.converged,
+            st.converged,
         )
 
 
-def finished_epochs(run_dir: str | Path) -> int | None:
-    """Epochs the run in ``run_dir`` has completed, by its last.pt (None: no last.pt yet)."""
+@dataclass(frozen=True)
+class RunProgress:
+    """How far a run folder's training went, by its last.pt."""
+
+    #: Epochs completed, and the epochs its config plans.
+    epochs: int
+    planned: int
+    #: Ended early by ``validation.patience``.
+    converged: bool
+    config: TrainConfig
+
+    def done(self, epochs: int | None = None) -> bool:
+        """Trained to the end: converged, or ``epochs`` (default: the planned) completed."""
+        return self.converged or self.epochs >= (self.planned if epochs is None else epochs)
+
+
+def run_progress(run_dir: str | Path) -> RunProgress | None:
+    """Where the run in ``run_dir`` stands (None: no last.pt yet)."""
     last = Path(run_dir) / "last.pt"
     if not last.is_file():
         return None
     ckpt = read_checkpoint(last)
-    return ckpt.train_state["state"]["epoch"] if ckpt.train_state else ckpt.epoch
+    if ckpt.run_config is None:
+        raise CheckpointError(f"{ckpt.path}: holds no training config")
+    cfg = config_from_mapping(ckpt.run_config, f"training config in {ckpt.path}")
+    state = ckpt.train_state["state"] if ckpt.train_state else {"epoch": ckpt.epoch}
+    return RunProgress(
+        state["epoch"], cfg.schedule.epochs, bool(state.get("converged", False)), cfg
+    )
 
 
 def resume_config(run_dir: str | Path) -> TrainConfig:
