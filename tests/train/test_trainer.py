@@ -17,6 +17,18 @@ def _weights(path):
     return read_checkpoint(path).model_state
 
 
+def _assert_same_weights(run_a, run_b):
+    a, b = _weights(run_a / "last.pt"), _weights(run_b / "last.pt")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def _log(run, kind, key):
+    """``key`` of every ``kind`` line of the run's log.jsonl."""
+    records = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    return [r[key] for r in records if r["type"] == kind]
+
+
 def test_run_folder_and_log(tiny_root, tmp_path):
     cfg = tiny_config(tiny_root)
     summary = Trainer(cfg, tmp_path / "run", progress=False).fit()
@@ -48,11 +60,8 @@ def test_max_steps_then_resume_equals_uninterrupted(tiny_root, tmp_path):
     part = Trainer(cfg, tmp_path / "part", max_steps=3, progress=False).fit()
     assert not part.finished and part.steps == 3
     Trainer(cfg, tmp_path / "part", resume=True, progress=False).fit()
-    a, b = _weights(tmp_path / "full" / "last.pt"), _weights(tmp_path / "part" / "last.pt")
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
-    log = (tmp_path / "part" / "log.jsonl").read_text().splitlines()
-    steps = [json.loads(x)["step"] for x in log if json.loads(x)["type"] == "step"]
+    _assert_same_weights(tmp_path / "full", tmp_path / "part")
+    steps = _log(tmp_path / "part", "step", "step")
     assert steps == sorted(set(steps))  # no step logged twice after the resume
 
 
@@ -64,12 +73,8 @@ def test_resume_with_a_longer_schedule_follows_the_new_milestones(tiny_root, tmp
     short = tiny_config(tiny_root, schedule={"epochs": 1, "milestones": [], "gamma": 0.5})
     Trainer(short, tmp_path / "extended", progress=False).fit()
     Trainer(long, tmp_path / "extended", resume=True, progress=False).fit()
-    a, b = _weights(tmp_path / "long" / "last.pt"), _weights(tmp_path / "extended" / "last.pt")
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
-    log = (tmp_path / "extended" / "log.jsonl").read_text().splitlines()
-    lrs = [json.loads(x)["lr"] for x in log if json.loads(x)["type"] == "epoch"]
-    assert lrs == [1e-3, 2.5e-4, 2.5e-4]
+    _assert_same_weights(tmp_path / "long", tmp_path / "extended")
+    assert _log(tmp_path / "extended", "epoch", "lr") == [1e-3, 2.5e-4, 2.5e-4]
 
 
 def test_patience_ends_the_run_when_validation_stops_improving(tiny_root, tmp_path, monkeypatch):
