@@ -132,10 +132,13 @@ def run_seconds(run: Path) -> float:
 
 
 def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:
-    """The run's figures: test AR@1 / AR@1% of best.pt and init.pt, validations, steps."""
+    """The run's figures: test AR@1 / AR@1% of best.pt and init.pt, validations, epochs trained
+    (and whether validation.patience ended them), wall seconds."""
     from transloc3d.eval.evaluate import evaluate_checkpoints
+    from transloc3d.train.trainer import run_progress
 
     ev = evaluate_checkpoints([run / "best.pt", run / "init.pt"], root, [dataset], device=device)
+    progress = run_progress(run)
     trained, initial = (ck.datasets[dataset] for ck in ev.checkpoints)
     vals = validations(run)
     best = ev.checkpoints[0]
@@ -149,6 +152,8 @@ def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:
         "val_ar_1_best": max(vals[1:]) if len(vals) > 1 else None,
         "best_epoch": best.epoch,
         "best_step": best.step,
+        "epochs": progress.epochs,
+        "converged": progress.converged,
         "seconds": run_seconds(run),
         "threads": (best.run_config or {}).get("threads"),
         "model_config": best.model_config,

@@ -193,6 +193,21 @@ def _mean_sd(st: dict | None) -> str:
     return f"{st['mean']:.1f}{sd}{rng}"
 
 
+def _epochs_note(runs: list[dict]) -> str:
+    """ " (30)", " (24-40; 2 of 3 converged)": the epochs the runs trained (rows written before
+    the study recorded them: nothing)."""
+    if not runs or any("epochs" not in r for r in runs):
+        return ""
+    lo, hi = min(r["epochs"] for r in runs), max(r["epochs"] for r in runs)
+    note = f"{lo}" if lo == hi else f"{lo}-{hi}"
+    converged = sum(bool(r.get("converged")) for r in runs)
+    if converged:
+        note += (
+            "; converged" if converged == len(runs) else f"; {converged} of {len(runs)} converged"
+        )
+    return f" ({note})"
+
+
 def accuracy_table(payload: dict) -> str:
     """benchmarks/accuracy.py: test AR@1 per variant over seeds, against the reference."""
     env = payload["environment"]
@@ -218,13 +233,14 @@ def accuracy_table(payload: dict) -> str:
                 else f"{spread:.1f}: " + ("exceeds" if row["exceeds_spread"] else "within")
             )
             vs = f"{diff:+.1f} ({verdict})"
-        runs = payload["runs"][label].values()
-        minutes = sum(r["seconds"] for r in runs) / len(runs) / 60
+        runs = list(payload["runs"][label].values())
+        minutes = f"{sum(r['seconds'] for r in runs) / len(runs) / 60:.1f}"
+        minutes += _epochs_note(runs)
         overrides = " ".join(f"`{o}`" for o in payload["variants"].get(label, [])) or "—"
         lines.append(
             f"| {label} | {overrides} | {len(row['seeds'])} | {_mean_sd(row['test_ar_1'])} "
             f"| {_mean_sd(row['test_ar_1pct'])} | {_mean_sd(row['random_test_ar_1'])} "
-            f"| {_mean_sd(row['val_ar_1_best'])} | {vs} | {minutes:.1f} |"
+            f"| {_mean_sd(row['val_ar_1_best'])} | {vs} | {minutes} |"
         )
     return "\n".join(lines)
 

@@ -8,6 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 import accuracy  # noqa: E402
+import report  # noqa: E402
 
 
 def _runs(ar):
@@ -112,3 +113,39 @@ def test_study_runs_every_job_once_and_writes_its_json(tmp_path, monkeypatch):
     argv[2] = str(other)
     with pytest.raises(SystemExit):
         accuracy.main([*argv, "--out", str(out)])
+
+
+def test_table_says_the_epochs_and_which_runs_converged():
+    def run(epochs=None, converged=False):
+        r = {"seconds": 600.0}
+        if epochs is not None:
+            r |= {"epochs": epochs, "converged": converged}
+        return r
+
+    assert report._epochs_note([run(30), run(30)]) == " (30)"
+    assert report._epochs_note([run(24, True), run(40), run(30, True)]) == (
+        " (24-40; 2 of 3 converged)"
+    )
+    assert report._epochs_note([run(26, True)]) == " (26; converged)"
+    assert report._epochs_note([run(30), run()]) == ""  # a row from before epochs were kept
+    runs = {"TransLoc3D": _runs([50.0, 52.0, 54.0]), "MinkLoc3D": _runs([60.0])}
+    for seeds in runs.values():
+        for seed, r in seeds.items():
+            r |= run(40 - int(seed), converged=seed == "1")
+    payload = {
+        "environment": {
+            "command": "python benchmarks/accuracy.py full",
+            "torch": "2",
+            "device": "cpu",
+        },
+        "dataset": {"root": "d", "test_set": "synthetic"},
+        "recipe": "r.yaml",
+        "reference": "TransLoc3D",
+        "variants": {"TransLoc3D": [], "MinkLoc3D": ["model=minkloc3d"]},
+        "runs": runs,
+        "summary": accuracy.summarise(runs),
+    }
+    rows = report.accuracy_table(payload).splitlines()
+    assert rows[4].startswith("| TransLoc3D | — | 3 | 52.0 ± 2.0 (50.0-54.0) |")
+    assert rows[4].endswith("| 10.0 (38-40; 1 of 3 converged) |")
+    assert rows[5].endswith("| 10.0 (40) |")
