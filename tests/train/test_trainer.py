@@ -79,7 +79,8 @@ def test_resume_with_a_longer_schedule_follows_the_new_milestones(tiny_root, tmp
 
 def test_patience_ends_the_run_when_validation_stops_improving(tiny_root, tmp_path, monkeypatch):
     """Validation scores scripted: the best at epoch 2, then two without a new best (one a tie):
-    with patience 2 the run ends after epoch 4 of 8, converged, and stays ended on a resume."""
+    with patience 2 the run ends after epoch 4 of 8, converged, and stays ended on a resume with
+    the same config; a resume with another patience follows that one."""
     from transloc3d.train.trainer import run_progress
 
     scores = iter([10.0, 20.0, 30.0, 25.0, 30.0, 99.0, 99.0, 99.0, 99.0])
@@ -97,6 +98,14 @@ def test_patience_ends_the_run_when_validation_stops_improving(tiny_root, tmp_pa
     assert progress.done() and progress.done(100)
     again = Trainer(cfg, run, resume=True, progress=False).fit()
     assert again.converged and again.epochs == 4 and again.steps == summary.steps
+    # A larger patience continues it for one more stale validation; patience 0 to the end.
+    scores = iter([20.0])
+    longer = Trainer(cfg.replace(["validation.patience=3"]), run, resume=True, progress=False)
+    assert longer.fit().converged and run_progress(run).epochs == 5
+    scores = iter([99.0, 50.0, 50.0])
+    to_end = Trainer(cfg.replace(["validation.patience=0"]), run, resume=True, progress=False)
+    end = to_end.fit()
+    assert end.finished and not end.converged and end.epochs == 8 and end.best_epoch == 6
     # Without patience the same scores run all 8 epochs.
     scores = iter([10.0, 20.0, 30.0, 25.0, 30.0, 99.0, 99.0, 99.0, 99.0])
     plain = tiny_config(tiny_root, schedule={"epochs": 8})

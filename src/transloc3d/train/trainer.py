@@ -256,6 +256,10 @@ class Trainer:
             if ts.get("scaler"):
                 self.scaler.load_state_dict(ts["scaler"])
             self.state = TrainState(**ts["state"])
+            # As with the schedule, the config decides: a larger patience (or 0) continues a run
+            # that an earlier one ended.
+            patience = cfg.validation.patience
+            self.state.converged = bool(patience and self.state.stale_validations >= patience)
             torch.set_rng_state(ts["torch_rng"])
             self.resumed_from = ckpt.step
 
