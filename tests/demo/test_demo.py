@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -57,6 +58,10 @@ def test_demo_on_mini_then_rerun_reuses_everything(tmp_path, capsys):
         assert (out / name.rstrip("/")).exists(), name
     for png in ("recall.png", "retrievals_transloc3d.png", "retrievals_minkloc3d.png", "arf.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    command = f"transloc3d demo --out {out} --preset mini --epochs 1"
+    assert f"Command: `{command}`" in (out / "results.md").read_text()
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["command"] == command and saved["epochs"] == 1
     first = capsys.readouterr().out
     assert "generating" in first and "training for 1 epochs" in first
     # More epochs: both trainings resume where they stopped; the dataset is reused.

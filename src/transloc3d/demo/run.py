@@ -150,6 +150,18 @@ def _pct(v) -> str:
     return "-" if not v or v.get("ar_1") is None else f"{v['ar_1']:.1f}"
 
 
+def demo_command(out: Path, preset: str, epochs: int, device: str) -> str:
+    """The `transloc3d demo` command line that makes these results (defaults left out)."""
+    parts = ["transloc3d", "demo", "--out", str(out)]
+    if preset != "small":
+        parts += ["--preset", preset]
+    if epochs != DEMO_EPOCHS:
+        parts += ["--epochs", str(epochs)]
+    if device != "cpu":
+        parts += ["--device", device]
+    return " ".join(parts)
+
+
 def run_demo(
     out: str | Path = "out/demo",
     *,
@@ -209,12 +221,13 @@ def run_demo(
     result.seconds["pictures"] = time.perf_counter() - t
 
     table = result.table_text()
+    command = demo_command(out, preset, epochs, device)
     files["results.md"] = "the comparison table (this run's numbers and the command)"
     atomic_write_text(
         out / "results.md",
-        "# transloc3d demo\n\nCommand: `transloc3d demo --out "
-        f"{out}`; test set: the {preset} synthetic benchmark's {DATASET} test runs, "
-        "averaged over the ordered (database, query) run pairs.\n\n```text\n" + table + "\n```\n",
+        f"# transloc3d demo\n\nCommand: `{command}`; test set: the {preset} synthetic "
+        f"benchmark's {DATASET} test runs, averaged over the ordered (database, query) run "
+        "pairs.\n\n```text\n" + table + "\n```\n",
     )
     for label in runs:
         files[f"runs/{DEMO_MODELS[label]}/"] = (
@@ -229,7 +242,16 @@ def run_demo(
     result.seconds["total"] = time.perf_counter() - t0
     atomic_write_text(
         out / "results.json",
-        json.dumps({"table": result.table, "seconds": result.seconds, "files": files}, indent=2)
+        json.dumps(
+            {
+                "command": command,
+                "epochs": epochs,
+                "table": result.table,
+                "seconds": result.seconds,
+                "files": files,
+            },
+            indent=2,
+        )
         + "\n",
     )
     return result
