@@ -59,9 +59,8 @@ class TrainState:
     batch_size: int = 32
     best_metric: float | None = None
     best_epoch: int | None = None
-    #: Validations since the best one, and whether they reached ``validation.patience``.
+    #: Validations in a row since the best one (early stopping: see :func:`converged`).
     stale_validations: int = 0
-    converged: bool = False
     #: Sums over the epoch's steps so far: loss, triplets, active triplets, steps.
     epoch_sums: dict = field(default_factory=lambda: {"loss": 0.0, "triplets": 0, "active": 0})
     epoch_steps: int = 0
@@ -255,11 +254,8 @@ class Trainer:
             self._follow_config_schedule()
             if ts.get("scaler"):
                 self.scaler.load_state_dict(ts["scaler"])
-            self.state = TrainState(**ts["state"])
-            # As with the schedule, the config decides: a larger patience (or 0) continues a run
-            # that an earlier one ended.
-            patience = cfg.validation.patience
-            self.state.converged = bool(patience and self.state.stale_validations >= patience)
+            # "converged" was stored by the checkpoints of one version; it is derived now.
+            self.state = TrainState(**{k: v for k, v in ts["state"].items() if k != "converged"})
             torch.set_rng_state(ts["torch_rng"])
             self.resumed_from = ckpt.step
 
@@ -510,9 +506,7 @@ class Trainer:
                 self._save("best.pt", {"validation": val}, with_state=False)
             elif metric is not None:
                 st.stale_validations += 1
-            patience = cfg.validation.patience
-            if patience and st.stale_validations >= patience and st.epoch < cfg.schedule.epochs:
-                st.converged = True
+            if converged(st, cfg):
                 record["converged"] = True
             self._tb({f"val/{k}": record["validation"][k] for k in ("ar_1", "ar_1pct")}, st.step)
         st.epoch_sums = {"loss": 0.0, "triplets": 0, "active": 0}
@@ -549,7 +543,7 @@ class Trainer:
         step_times: list[float] = []
         stopped = False
         try:
-            while st.epoch < epochs and not stopped and not st.converged:
+            while st.epoch < epochs and not stopped and not converged(st, cfg):
                 self.sampler.batch_size = st.batch_size
                 batches = self.sampler.epoch_batches(st.epoch)
                 if not batches:
@@ -631,9 +625,21 @@ class Trainer:
             st.best_epoch,
             initial,
             last_val,
-            st.epoch >= epochs or st.converged,
-            st.converged,
+            st.epoch >= epochs or converged(st, cfg),
+            converged(st, cfg),
         )
+
+
+def converged(state: TrainState, cfg: TrainConfig) -> bool:
+    """Whether early stopping ended the run: ``validation.patience`` validations in a row
+    without a new best, before the schedule's last epoch. Derived from the config rather than
+    stored, so that a resume with another patience (or 0) follows that one."""
+    patience = cfg.validation.patience
+    return (
+        bool(patience)
+        and state.stale_validations >= patience
+        and (state.epoch < cfg.schedule.epochs)
+    )
 
 
 @dataclass(frozen=True)
@@ -645,7 +651,6 @@ class RunProgress:
     planned: int
     #: Ended early by ``validation.patience``.
     converged: bool
-    config: TrainConfig
 
     def done(self, epochs: int | None = None) -> bool:
         """Trained to the end: converged, or ``epochs`` (default: the planned) completed."""
@@ -658,18 +663,20 @@ def run_progress(run_dir: str | Path) -> RunProgress | None:
     if not last.is_file():
         return None
     ckpt = read_checkpoint(last)
-    if ckpt.run_config is None:
-        raise CheckpointError(f"{ckpt.path}: holds no training config")
-    cfg = config_from_mapping(ckpt.run_config, f"training config in {ckpt.path}")
-    state = ckpt.train_state["state"] if ckpt.train_state else {"epoch": ckpt.epoch}
-    return RunProgress(
-        state["epoch"], cfg.schedule.epochs, bool(state.get("converged", False)), cfg
-    )
+    cfg = _run_config(ckpt)
+    if not ckpt.train_state:
+        return RunProgress(ckpt.epoch, cfg.schedule.epochs, False)
+    saved = ckpt.train_state["state"]
+    state = TrainState(saved["epoch"], stale_validations=saved.get("stale_validations", 0))
+    return RunProgress(state.epoch, cfg.schedule.epochs, converged(state, cfg))
 
 
 def resume_config(run_dir: str | Path) -> TrainConfig:
     """The training config a run folder's last.pt was written with."""
-    ckpt = read_checkpoint(Path(run_dir) / "last.pt")
+    return _run_config(read_checkpoint(Path(run_dir) / "last.pt"))
+
+
+def _run_config(ckpt) -> TrainConfig:
     if ckpt.run_config is None:
         raise CheckpointError(f"{ckpt.path}: holds no training config")
     return config_from_mapping(ckpt.run_config, f"training config in {ckpt.path}")
