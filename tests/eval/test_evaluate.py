@@ -11,7 +11,11 @@ import torch
 
 from tests.eval.helpers import make_checkpoint, place_cloud, write_dataset
 from transloc3d.data.benchmark import write_bin, write_locations_csv
+from transloc3d.data.protocol import build_test_sets
 from transloc3d.eval.evaluate import (
+    _write_cache,
+    descriptor_cache_key,
+    descriptor_cache_path,
     evaluate_checkpoint,
     evaluate_checkpoints,
 )
@@ -142,6 +146,25 @@ def test_cache_is_reused_and_never_stale(bench, ckpts, tmp_path):
     moved.cache_path.write_bytes(b"not an npz")
     redo = evaluate_checkpoint(ckpts[0], bench).datasets["tiny"]
     assert not redo.from_cache and redo.ar_1 == moved.ar_1
+
+
+def test_cache_of_another_device_is_never_read(bench, ckpts):
+    # A GPU's descriptors differ from the CPU's at rounding level: a CPU evaluation must not
+    # read them. Plant descriptors under the CUDA key and name that would rank everything wrong.
+    ckpt = read_checkpoint(ckpts[0])
+    sets = build_test_sets(bench, "tiny")
+    cuda_path = descriptor_cache_path(sets, ckpt.hash, device="cuda")
+    assert cuda_path != descriptor_cache_path(sets, ckpt.hash) and cuda_path.stem.endswith("-cuda")
+    assert descriptor_cache_key(ckpt.hash, sets, "cuda") != descriptor_cache_key(ckpt.hash, sets)
+    size = ckpt.build_model().descriptor_size
+    planted = [np.full((len(f), size), float(i)) for i, f in enumerate(sets.db_files)]
+    _write_cache(cuda_path, descriptor_cache_key(ckpt.hash, sets, "cuda"), planted)
+
+    cpu = evaluate_checkpoint(ckpts[0], bench).datasets["tiny"]
+    fresh = evaluate_checkpoint(ckpts[0], bench, use_cache=False).datasets["tiny"]
+    assert not cpu.from_cache and cpu.cache_path != cuda_path
+    np.testing.assert_array_equal(cpu.recall_at_n, fresh.recall_at_n)
+    assert evaluate_checkpoint(ckpts[0], bench).datasets["tiny"].from_cache  # its own entry
 
 
 def test_several_checkpoints_table_and_curves(shared):

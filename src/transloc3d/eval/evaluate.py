@@ -9,7 +9,9 @@ Descriptors are cached under ``<root>/.transloc3d_cache/descriptors/`` in ``.npz
 pickle) named and checked by a key over the checkpoint's hash (config and weights), the test
 set's protocol key (``EvalSets.key``: generator version, parameters, CSV bytes) and the size and
 modification time of every submap file, so a changed checkpoint, protocol, CSV or submap is
-recomputed, never read stale.
+recomputed, never read stale. Descriptors computed off the CPU (CUDA kernels differ from the
+CPU's at float-rounding level) are keyed and named by that device kind as well, so a CPU
+evaluation never reads a GPU's descriptors nor the reverse; CPU keys carry no device, as before.
 """
 
 from __future__ import annotations
@@ -172,8 +174,9 @@ def _files_fingerprint(root: Path, files: list[str]) -> str:
     return h.hexdigest()
 
 
-def descriptor_cache_key(checkpoint_hash: str, sets: EvalSets) -> str:
-    """The key of a test set's descriptors for a checkpoint (see the module docstring)."""
+def descriptor_cache_key(checkpoint_hash: str, sets: EvalSets, device: str = "cpu") -> str:
+    """The key of a test set's descriptors for a checkpoint computed on a device kind
+    (``"cpu"``, ``"cuda"``; see the module docstring)."""
     files = [f for run in sets.db_files for f in run]
     doc = {
         "version": CACHE_VERSION,
@@ -183,15 +186,21 @@ def descriptor_cache_key(checkpoint_hash: str, sets: EvalSets) -> str:
         "runs": sets.run_names,
         "files": _files_fingerprint(Path(sets.root), files),
     }
+    if device != "cpu":  # CPU keys stay those of the caches written before devices were keyed
+        doc["device"] = device
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
 def descriptor_cache_path(
-    sets: EvalSets, checkpoint_hash: str, cache_dir: str | os.PathLike | None = None
+    sets: EvalSets,
+    checkpoint_hash: str,
+    cache_dir: str | os.PathLike | None = None,
+    device: str = "cpu",
 ) -> Path:
-    """Where a test set's descriptors for a checkpoint are cached."""
+    """Where a test set's descriptors for a checkpoint, computed on a device kind, are cached."""
     base = Path(cache_dir) if cache_dir is not None else Path(sets.root) / CACHE_DIRNAME
-    return base / "descriptors" / f"{sets.name}-{checkpoint_hash[:16]}-{sets.key[:16]}.npz"
+    suffix = "" if device == "cpu" else f"-{device}"
+    return base / "descriptors" / f"{sets.name}-{checkpoint_hash[:16]}-{sets.key[:16]}{suffix}.npz"
 
 
 def _read_cache(path: Path, key: str, sets: EvalSets, size: int) -> list[np.ndarray] | None:
@@ -230,8 +239,9 @@ def set_descriptors(
     from the cache when its key matches; returns (descriptors, cache path, from cache)."""
     path = key = None
     if use_cache:
-        key = descriptor_cache_key(checkpoint_hash, sets)
-        path = descriptor_cache_path(sets, checkpoint_hash, cache_dir)
+        device = next(model.parameters()).device.type
+        key = descriptor_cache_key(checkpoint_hash, sets, device)
+        path = descriptor_cache_path(sets, checkpoint_hash, cache_dir, device)
         cached = _read_cache(path, key, sets, model.descriptor_size)
         if cached is not None:
             return cached, path, True
