@@ -112,23 +112,16 @@ def train_run(recipe: Path, root: Path, run: Path, overrides: list[str], seed: i
 def validations(run: Path) -> list[float]:
     """Validation AR@1 of every validation in the run's log, in order (the first: before
     training)."""
-    out = []
-    for line in (run / "log.jsonl").read_text().splitlines():
-        rec = json.loads(line)
-        val = rec.get("validation")
-        if val and val.get("ar_1") is not None:
-            out.append(val["ar_1"])
-    return out
+    from transloc3d.train.log import read_run_log
+
+    return [v for _, v in read_run_log(run).validations("ar_1")]
 
 
 def run_seconds(run: Path) -> float:
     """Wall seconds of the run's epochs (resumed parts included, waits between them not)."""
-    total = 0.0
-    for line in (run / "log.jsonl").read_text().splitlines():
-        rec = json.loads(line)
-        if rec.get("type") == "epoch":
-            total += rec.get("seconds", 0.0)
-    return total
+    from transloc3d.train.log import read_run_log
+
+    return read_run_log(run).seconds
 
 
 def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:

@@ -56,7 +56,8 @@ def test_demo_on_mini_then_rerun_reuses_everything(tmp_path, capsys):
     for name in result.files:
         assert f"`{name}`" in index
         assert (out / name.rstrip("/")).exists(), name
-    for png in ("recall.png", "retrievals_transloc3d.png", "retrievals_minkloc3d.png", "arf.png"):
+    pngs = ("recall.png", "training.png", "retrievals_transloc3d.png", "retrievals_minkloc3d.png")
+    for png in (*pngs, "arf.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     command = f"transloc3d demo --out {out} --preset mini --epochs 1"
     assert f"Command: `{command}`" in (out / "results.md").read_text()

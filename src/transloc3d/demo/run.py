@@ -9,7 +9,8 @@ Steps, each reused when already done (an interrupted demo goes on where it stopp
    an unfinished run is resumed, a finished one kept;
 3. both trained models and their random initial weights (``init.pt``) evaluated under the
    benchmark protocol on the test runs;
-4. the comparison table, the Recall@N plot, retrieval pictures and the ARF branch weights.
+4. the comparison table, the Recall@N plot, both trainings' loss and validation curves,
+   retrieval pictures and the ARF branch weights.
 
 Everything goes under ``OUT``; ``OUT/INDEX.md`` says what each file is.
 """
@@ -172,9 +173,11 @@ def run_demo(
 ) -> DemoResult:
     """Run (or continue) the demo into ``out``; returns what it made."""
     from transloc3d.eval.evaluate import evaluate_checkpoints
+    from transloc3d.train.log import read_run_log
     from transloc3d.viz.arf import show_arf
     from transloc3d.viz.curves import plot_recall_curves
     from transloc3d.viz.retrievals import show_retrievals
+    from transloc3d.viz.training import plot_training_curves
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -212,6 +215,9 @@ def run_demo(
     files["metrics.json"] = "metrics of every checkpoint (AR@1, AR@1%, Recall@1..25, per pair)"
     plot_recall_curves(curves, out / "recall.png", title="Recall@N, synthetic test runs")
     files["recall.png"] = "Recall@N of the trained and random-weight models"
+    logs = {label: read_run_log(run) for label, run in runs.items()}
+    plot_training_curves(logs, out / "training.png", title="Training on the synthetic runs")
+    files["training.png"] = "training loss and validation AR@1 per epoch of both models"
     for label, run in runs.items():
         name = f"retrievals_{DEMO_MODELS[label]}.png"
         show_retrievals(run / "best.pt", root, DATASET, out / name, device=device)

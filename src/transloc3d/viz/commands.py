@@ -1,8 +1,10 @@
-"""Subcommands of this stage (see transloc3d.cli): `transloc3d show retrievals | arf`."""
+"""Subcommands of this stage (see transloc3d.cli): `transloc3d show retrievals | arf |
+training`."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def register(subparsers) -> None:
@@ -61,6 +63,26 @@ def register(subparsers) -> None:
     arf.add_argument("--out", required=True, help="PNG file to write")
     arf.set_defaults(func=_cmd_arf)
 
+    tr = kinds.add_parser(
+        "training",
+        help="training loss and validation AR@1 per epoch of one or more runs",
+        description=(
+            "The mean loss of each epoch and the validation score after each validating epoch "
+            "of one or more run folders (from their log.jsonl; a run still training works "
+            "too), the best validation (best.pt) starred, learning-rate changes dotted."
+        ),
+    )
+    tr.add_argument("runs", nargs="+", metavar="RUN", help="run folders (holding log.jsonl)")
+    tr.add_argument(
+        "--labels", nargs="+", metavar="LABEL", help="one legend label per RUN (default: names)"
+    )
+    tr.add_argument(
+        "--metric", choices=("ar_1", "ar_1pct"), default="ar_1", help="validation score drawn"
+    )
+    tr.add_argument("--title", help="picture title")
+    tr.add_argument("--out", required=True, help="PNG file to write")
+    tr.set_defaults(func=_cmd_training)
+
     show.set_defaults(func=lambda args: _no_picture(show))
 
 
@@ -106,5 +128,36 @@ def _cmd_arf(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
     )
+    print(f"wrote {out}")
+    return 0
+
+
+def run_labels(runs: list[str]) -> list[str]:
+    """Legend labels for run folders: their names, with as many parent folders as it takes to
+    tell them apart (``transloc3d/seed0`` and ``minkloc3d/seed0``)."""
+    paths = [Path(r).resolve() for r in runs]
+    depth = 1
+    while True:
+        labels = ["/".join(p.parts[-depth:]) for p in paths]
+        if len(set(labels)) == len(labels) or depth >= max(len(p.parts) for p in paths):
+            return labels
+        depth += 1
+
+
+def _cmd_training(args: argparse.Namespace) -> int:
+    from transloc3d.train.log import read_run_log
+    from transloc3d.viz.training import plot_training_curves
+
+    labels = args.labels or run_labels(args.runs)
+    if len(labels) != len(args.runs):
+        raise ValueError(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"--labels: each run needs its own label, got {labels}")
+    logs = {label: read_run_log(run) for label, run in zip(labels, args.runs, strict=True)}
+    out = plot_training_curves(logs, args.out, metric=args.metric, title=args.title)
+    for label, log in logs.items():
+        best = log.best(args.metric)
+        at = "no validation yet" if best is None else f"best {best[1]:.1f} after epoch {best[0]}"
+        print(f"{label}: {len(log.epochs)} epochs, {at}")
     print(f"wrote {out}")
     return 0

@@ -12,21 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from transloc3d.viz.figure import new_figure, save_png
+from transloc3d.viz.figure import check_labels, line_style, new_figure, save_png
 
 FIGSIZE = (7.0, 5.0)
-
-# Line styles cycle with the colours so that curves stay apart in greyscale print.
-_STYLES = ("-", "--", "-.", ":")
-_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
-
-
-def _check_labels(curves: dict, what: str) -> None:
-    if not isinstance(curves, dict) or not curves:
-        raise ValueError(f"{what}: expected a non-empty dict of label -> curve")
-    for label in curves:
-        if not isinstance(label, str) or not label.strip():
-            raise ValueError(f"{what}: labels must be non-empty strings, got {label!r}")
 
 
 def _as_curve(values, label: str, name: str, low: float, high: float) -> np.ndarray:
@@ -42,14 +30,6 @@ def _as_curve(values, label: str, name: str, low: float, high: float) -> np.ndar
     return arr
 
 
-def _style(i: int) -> dict:
-    return {
-        "color": f"C{i % 10}",
-        "linestyle": _STYLES[i % len(_STYLES)],
-        "marker": _MARKERS[i % len(_MARKERS)],
-    }
-
-
 def plot_recall_curves(
     curves: dict[str, np.ndarray], path: str | os.PathLike, title: str | None = None
 ) -> Path:
@@ -58,7 +38,7 @@ def plot_recall_curves(
     A curve must be 1-D, in [0, 100] (percent, as ``RecallResult.recall_at_n``) and
     non-decreasing (Recall@N counts more retrievals as N grows). Returns the path written.
     """
-    _check_labels(curves, "recall curves")
+    check_labels(curves, "recall curves")
     checked = {}
     for label, values in curves.items():
         arr = _as_curve(values, label, "Recall@N", 0.0, 100.0)
@@ -78,7 +58,13 @@ def plot_recall_curves(
         # About a dozen markers per line whatever its length, so they mark without cluttering.
         every = max(1, len(arr) // 12)
         ax.plot(
-            n, arr, lw=2.0, ms=5, markevery=every, label=f"{label} ({arr[0]:.1f} % @1)", **_style(i)
+            n,
+            arr,
+            lw=2.0,
+            ms=5,
+            markevery=every,
+            label=f"{label} ({arr[0]:.1f} % @1)",
+            **line_style(i),
         )
     ax.set_xlim(0.5, n_max + 0.5)
     ax.set_xticks(_n_ticks(n_max))
@@ -127,7 +113,7 @@ def plot_precision_recall(
     "precision" (e.g. :func:`f1_max_point`); its "f1", when given, is printed in the legend.
     Returns the path written.
     """
-    _check_labels(curves, "precision-recall curves")
+    check_labels(curves, "precision-recall curves")
     checked = {}
     for label, pair in curves.items():
         if not isinstance(pair, (tuple, list)) or len(pair) != 2:
@@ -151,7 +137,7 @@ def plot_precision_recall(
     fig = new_figure(*FIGSIZE)
     ax = fig.add_subplot()
     for i, (label, (r, p)) in enumerate(checked.items()):
-        style = _style(i)
+        style = line_style(i)
         ax.plot(r, p, lw=2.0, color=style["color"], linestyle=style["linestyle"], label=label)
         if label in marks:
             m = marks[label]

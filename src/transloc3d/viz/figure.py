@@ -10,6 +10,29 @@ from transloc3d.utils.io import atomic_path
 #: Pixels per inch of every PNG this package writes.
 DPI = 100
 
+# Line styles cycle with the colours so that curves stay apart in greyscale print.
+_STYLES = ("-", "--", "-.", ":")
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+
+
+def line_style(i: int) -> dict:
+    """Colour, line style and marker of the ``i``-th line of a picture (all three differ
+    between neighbours, so lines stay apart in greyscale)."""
+    return {
+        "color": f"C{i % 10}",
+        "linestyle": _STYLES[i % len(_STYLES)],
+        "marker": _MARKERS[i % len(_MARKERS)],
+    }
+
+
+def check_labels(curves: dict, what: str) -> None:
+    """Refuse anything but a non-empty dict keyed by non-empty strings (the lines' labels)."""
+    if not isinstance(curves, dict) or not curves:
+        raise ValueError(f"{what}: expected a non-empty dict of label -> curve")
+    for label in curves:
+        if not isinstance(label, str) or not label.strip():
+            raise ValueError(f"{what}: labels must be non-empty strings, got {label!r}")
+
 
 def check_png_path(path: str | os.PathLike) -> Path:
     """``path`` as a Path, refused unless it names a .png file that could be written."""

@@ -1,0 +1,115 @@
+"""Reading a run's ``log.jsonl`` back: the epoch lines and the validations, typed.
+
+The trainer writes the log (``Trainer._log``; the fields are listed in docs/training.md). This
+module is the one reader of it, for the training-curve picture (``transloc3d show training``)
+and the studies under ``benchmarks/``. A resumed run's log has no repeated lines (the trainer
+drops the lines after the checkpoint it resumes from), so each epoch appears once.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from transloc3d.train.trainer import LOG_FILE
+
+
+@dataclass(frozen=True)
+class EpochEntry:
+    """One epoch line: ``epoch`` counts the epochs done (1 after the first)."""
+
+    epoch: int
+    step: int
+    loss: float | None
+    active_share: float | None
+    batch_size: int | None
+    lr: float | None
+    seconds: float
+    #: AR@1 and AR@1% (percent) of the validation at the end of this epoch, if it validated.
+    validation: dict | None = None
+    #: ``validation.patience`` ended the run here.
+    converged: bool = False
+
+
+@dataclass
+class RunLog:
+    """A run's log: the validation of the initial weights and one entry per finished epoch."""
+
+    path: Path
+    epochs: list[EpochEntry] = field(default_factory=list)
+    initial_validation: dict | None = None
+    steps: int = 0
+    #: The learning rate of the first step (the epoch lines give the rate after each epoch).
+    first_lr: float | None = None
+
+    @property
+    def seconds(self) -> float:
+        """Wall seconds of the logged epochs (resumed parts included, pauses between not)."""
+        return sum(e.seconds for e in self.epochs)
+
+    def validations(self, metric: str = "ar_1") -> list[tuple[int, float]]:
+        """(epoch, ``metric``) of every validation in order, the initial weights' as epoch 0."""
+        out = []
+        if self.initial_validation and self.initial_validation.get(metric) is not None:
+            out.append((0, float(self.initial_validation[metric])))
+        for e in self.epochs:
+            if e.validation and e.validation.get(metric) is not None:
+                out.append((e.epoch, float(e.validation[metric])))
+        return out
+
+    def best(self, metric: str = "ar_1") -> tuple[int, float] | None:
+        """(epoch, value) of the best validation after training started (first one on ties),
+        the one ``best.pt`` holds; None when no epoch validated."""
+        trained = [(e, v) for e, v in self.validations(metric) if e > 0]
+        if not trained:
+            return None
+        return max(trained, key=lambda ev: (ev[1], -ev[0]))
+
+
+def read_run_log(run_dir: str | os.PathLike) -> RunLog:
+    """The :class:`RunLog` of a run folder (or of a ``log.jsonl`` path given directly).
+
+    A missing file raises FileNotFoundError; a line that is not a JSON object, or an epoch line
+    without its ``epoch``, raises ValueError naming the file and the line.
+    """
+    path = Path(run_dir)
+    if path.is_dir() or path.suffix != ".jsonl":
+        path = path / LOG_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no training log (is {path.parent} a run folder?)")
+    log = RunLog(path=path)
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}:{number}: not a JSON line ({e.msg})") from None
+        if not isinstance(rec, dict):
+            raise ValueError(f"{path}:{number}: expected a JSON object, got {type(rec).__name__}")
+        kind = rec.get("type")
+        if kind == "step":
+            log.steps = max(log.steps, int(rec.get("step", 0)))
+            if rec.get("step") == 1:
+                log.first_lr = rec.get("lr")
+        elif kind == "validation" and rec.get("initial"):
+            log.initial_validation = rec.get("validation")
+        elif kind == "epoch":
+            if not isinstance(rec.get("epoch"), int):
+                raise ValueError(f"{path}:{number}: epoch line without an integer 'epoch'")
+            log.epochs.append(
+                EpochEntry(
+                    epoch=rec["epoch"],
+                    step=int(rec.get("step", 0)),
+                    loss=rec.get("loss"),
+                    active_share=rec.get("active_share"),
+                    batch_size=rec.get("batch_size"),
+                    lr=rec.get("lr"),
+                    seconds=float(rec.get("seconds", 0.0)),
+                    validation=rec.get("validation"),
+                    converged=bool(rec.get("converged", False)),
+                )
+            )
+    return log
