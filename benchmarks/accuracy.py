@@ -10,7 +10,9 @@ initial weights) are evaluated on the test runs. Finished runs are kept, unfinis
 so the study can be interrupted and rerun, across sessions if need be. After every run the JSON
 (``benchmarks/results/accuracy_STUDY.json``) is rewritten with what is finished; the README's
 table is rendered from it by ``python benchmarks/report.py --readme README.md``. ``--jobs N``
-trains N runs at once, each with ``threads = cores // N`` (written into its config).
+trains N runs at once, each with ``threads = cores // N`` (written into its config, and passed
+to a resumed run too: rerun with ``--jobs 1`` once only one run is left, and it resumes on
+all the cores).
 
 Studies:
 
@@ -86,25 +88,39 @@ def slug(label: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in label.lower()).strip("_")
 
 
-def train_run(recipe: Path, root: Path, run: Path, overrides: list[str], seed: int, device: str):
-    """Train (or resume, or keep) one run in a child ``transloc3d train`` process."""
+def train_run(
+    recipe: Path,
+    root: Path,
+    run: Path,
+    overrides: list[str],
+    seed: int,
+    device: str,
+    threads: int | None = None,
+):
+    """Train (or resume, or keep) one run in a child ``transloc3d train`` process.
+
+    ``threads`` (torch threads; None: the recipe's) is passed to a resumed run as well, so that
+    a study restarted with fewer ``--jobs`` gives its unfinished run the cores the finished ones
+    left (a run started as one of two keeps ``threads=1`` in its config otherwise).
+    """
     from transloc3d.train.trainer import run_progress
 
+    share = [] if threads is None else [f"threads={threads}"]
     progress = run_progress(run)
     if progress is not None:
         if progress.done() and (run / "best.pt").is_file():
             how = ", converged" if progress.converged else ""
             print(f"  {run}: finished ({progress.epochs} epochs{how}), kept")
             return
-        cmd = ["--resume", str(run)]
-        print(f"  {run}: resuming after epoch {progress.epochs}")
+        cmd = ["--resume", str(run), *share]
+        print(f"  {run}: resuming after epoch {progress.epochs} ({' '.join(share) or 'as set'})")
     else:
         if run.exists():  # made, but killed before its first checkpoint
             shutil.rmtree(run)
         run.parent.mkdir(parents=True, exist_ok=True)
         cmd = ["--config", str(recipe), "--root", str(root), "--out", str(run)]
-        cmd += [*overrides, f"seed={seed}"]
-        print(f"  {run}: training ({' '.join(overrides + [f'seed={seed}'])})")
+        cmd += [*overrides, f"seed={seed}", *share]
+        print(f"  {run}: training ({' '.join([*overrides, f'seed={seed}', *share])})")
     cmd = [sys.executable, "-m", "transloc3d", "train", *cmd, "--device", device, "--no-progress"]
     subprocess.run(cmd, check=True)
 
@@ -229,14 +245,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     runs: dict[str, dict[str, dict]] = previous.get("runs", {})
     env = environment(torch.device(args.device)) | {"started": time.strftime("%Y-%m-%d %H:%M:%S")}
-    # With several jobs each training gets its share of the cores (recorded in its config).
-    extra = [f"threads={max(1, (os.cpu_count() or 1) // args.jobs)}"] if args.jobs > 1 else []
+    # Each training gets its share of the cores (recorded in its config), resumed ones too.
+    threads = max(1, (os.cpu_count() or 1) // args.jobs)
     lock = threading.Lock()
 
     def one(seed: int, label: str) -> None:
         run = args.runs / args.study / slug(label) / f"seed{seed}"
         print(f"{label}, seed {seed}:", flush=True)
-        train_run(recipe, args.root, run, [*variants[label], *extra], seed, args.device)
+        train_run(recipe, args.root, run, variants[label], seed, args.device, threads)
         with lock:  # one evaluation at a time, one writer of the JSON
             r = runs.setdefault(label, {})[str(seed)] = evaluate_run(
                 run, args.root, dataset, args.device

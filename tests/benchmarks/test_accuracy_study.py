@@ -70,9 +70,9 @@ def test_study_runs_every_job_once_and_writes_its_json(tmp_path, monkeypatch):
 
     calls, lock = [], threading.Lock()
 
-    def fake_train(recipe, root, run, overrides, seed, device):
+    def fake_train(recipe, root, run, overrides, seed, device, threads):
         with lock:
-            calls.append((run.parent.name, seed, tuple(overrides)))
+            calls.append((run.parent.name, seed, (*overrides, threads)))
 
     def fake_eval(run, root, dataset, device):
         seed = int(run.name.removeprefix("seed"))
@@ -101,7 +101,7 @@ def test_study_runs_every_job_once_and_writes_its_json(tmp_path, monkeypatch):
     assert sorted((v, s) for v, s, _ in calls) == [
         (v, s) for v in ("transloc3d", "w_o_arf") for s in (0, 1, 2)
     ]
-    assert {o for _, _, o in calls} == {("threads=2",), ("model.arf=false", "threads=2")}
+    assert {o for _, _, o in calls} == {(2,), ("model.arf=false", 2)}
     data = json.loads(out.read_text())
     assert sorted(data["runs"]) == ["TransLoc3D", "w/o ARF"]
     assert sorted(data["runs"]["w/o ARF"]) == ["0", "1", "2"]
@@ -113,6 +113,34 @@ def test_study_runs_every_job_once_and_writes_its_json(tmp_path, monkeypatch):
     argv[2] = str(other)
     with pytest.raises(SystemExit):
         accuracy.main([*argv, "--out", str(out)])
+
+
+def test_train_run_gives_new_and_resumed_runs_their_threads(tmp_path, monkeypatch):
+    """A run started as one of two jobs (threads=1) and resumed by a study with one job gets
+    the threads of that study, not the ones in its config; a finished run is kept."""
+    import subprocess
+
+    from transloc3d.train import trainer
+
+    commands, progress = [], {}
+    monkeypatch.setattr(subprocess, "run", lambda cmd, check: commands.append(cmd[3:]))
+    monkeypatch.setattr(trainer, "run_progress", lambda run: progress.get(run.name))
+    recipe, root, run = tmp_path / "r.yaml", tmp_path / "data", tmp_path / "seed0"
+    accuracy.train_run(recipe, root, run, ["model.arf=false"], 0, "cpu", threads=1)
+    assert commands.pop() == [
+        "train", "--config", str(recipe), "--root", str(root), "--out", str(run),
+        "model.arf=false", "seed=0", "threads=1", "--device", "cpu", "--no-progress",
+    ]  # fmt: skip
+    progress["seed0"] = trainer.RunProgress(epochs=3, planned=40, converged=False)
+    accuracy.train_run(recipe, root, run, ["model.arf=false"], 0, "cpu", threads=2)
+    assert commands.pop() == [
+        "train", "--resume", str(run), "threads=2", "--device", "cpu", "--no-progress",
+    ]  # fmt: skip
+    progress["seed0"] = trainer.RunProgress(epochs=40, planned=40, converged=False)
+    (run / "best.pt").parent.mkdir(parents=True, exist_ok=True)
+    (run / "best.pt").write_bytes(b"")
+    accuracy.train_run(recipe, root, run, [], 0, "cpu", threads=2)
+    assert commands == []
 
 
 def test_table_says_the_epochs_and_which_runs_converged():
