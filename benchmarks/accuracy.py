@@ -125,31 +125,18 @@ def train_run(
     subprocess.run(cmd, check=True)
 
 
-def validations(run: Path) -> list[float]:
-    """Validation AR@1 of every validation in the run's log, in order (the first: before
-    training)."""
-    from transloc3d.train.log import read_run_log
-
-    return [v for _, v in read_run_log(run).validations("ar_1")]
-
-
-def run_seconds(run: Path) -> float:
-    """Wall seconds of the run's epochs (resumed parts included, waits between them not)."""
-    from transloc3d.train.log import read_run_log
-
-    return read_run_log(run).seconds
-
-
 def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:
     """The run's figures: test AR@1 / AR@1% of best.pt and init.pt, validations, epochs trained
     (and whether validation.patience ended them), wall seconds."""
     from transloc3d.eval.evaluate import evaluate_checkpoints
+    from transloc3d.train.log import read_run_log
     from transloc3d.train.trainer import run_progress
 
     ev = evaluate_checkpoints([run / "best.pt", run / "init.pt"], root, [dataset], device=device)
     progress = run_progress(run)
     trained, initial = (ck.datasets[dataset] for ck in ev.checkpoints)
-    vals = validations(run)
+    log = read_run_log(run)  # one read: the validations (initial first) and the seconds
+    vals = [v for _, v in log.validations("ar_1")]
     best = ev.checkpoints[0]
     return {
         "run": str(run),
@@ -163,7 +150,7 @@ def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:
         "best_step": best.step,
         "epochs": progress.epochs,
         "converged": progress.converged,
-        "seconds": run_seconds(run),
+        "seconds": log.seconds,
         "threads": (best.run_config or {}).get("threads"),
         "model_config": best.model_config,
     }
