@@ -13,7 +13,9 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from transloc3d.train.trainer import LOG_FILE
+#: The log's file name in a run folder (the trainer writes it; this module owns the format's
+#: reading, and importing it needs neither torch nor the models).
+LOG_FILE = "log.jsonl"
 
 
 @dataclass(frozen=True)

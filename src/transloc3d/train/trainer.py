@@ -39,13 +39,13 @@ from transloc3d.train.data import (
     check_submap_files,
     identity_collate,
 )
+from transloc3d.train.log import LOG_FILE
 from transloc3d.train.loss import build_loss
 from transloc3d.train.multistage import multistage_backward
 from transloc3d.train.sampler import PairBatchSampler, next_batch_size, shard
 from transloc3d.utils.io import atomic_write_text
 
 CONFIG_FILE = "config.yaml"
-LOG_FILE = "log.jsonl"
 
 
 @dataclass
