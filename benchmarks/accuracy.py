@@ -2,6 +2,7 @@
 
     python benchmarks/accuracy.py ablations --root DATA --runs DIR [--seeds 0 1 2] [--variants ...]
     python benchmarks/accuracy.py full --root DATA_FULL --runs DIR
+    python benchmarks/accuracy.py full --root DATA_FULL --runs DIR --snapshot
 
 Each (variant, seed) is one ``transloc3d train`` run in its own process, under
 ``DIR/STUDY/VARIANT/seedS``, with the study's recipe (``configs/train/*.yaml``) and the variant's
@@ -13,6 +14,12 @@ table is rendered from it by ``python benchmarks/report.py --readme README.md``.
 trains N runs at once, each with ``threads = cores // N`` (written into its config, and passed
 to a resumed run too: rerun with ``--jobs 1`` once only one run is left, and it resumes on
 all the cores).
+
+``--snapshot`` trains nothing: it evaluates every started run's ``best.pt`` as it stands, also
+while the study trains it in another process, and records the row marked unfinished (its epochs
+so far); the study replaces the row once the run ends, and a snapshot never replaces a finished
+row. Writers of one JSON take turns on a lock file and merge their rows into what is on disk, so
+a snapshot and a running study keep each other's rows.
 
 Studies:
 
@@ -33,6 +40,7 @@ the mean test AR@1 to the full model's with the spread it must exceed to count
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -149,7 +157,10 @@ def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:
         "best_epoch": best.epoch,
         "best_step": best.step,
         "epochs": progress.epochs,
+        "planned_epochs": progress.planned,
         "converged": progress.converged,
+        # False: a snapshot of a run still training (its best.pt so far).
+        "finished": progress.done(),
         "seconds": log.seconds,
         "threads": (best.run_config or {}).get("threads"),
         "model_config": best.model_config,
@@ -166,6 +177,56 @@ def _stats(values: list[float]) -> dict:
     }
 
 
+def _finished(row: dict) -> bool:
+    # Rows written before snapshots existed were all written after their run ended.
+    return row.get("finished", True)
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    """Hold an exclusive lock on ``path``'s lock file (POSIX; elsewhere: no lock)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def record_run(out: Path, label: str, seed: int, row: dict, payload: dict) -> bool:
+    """Merge one run's row into the study JSON on disk and rewrite it (summary included).
+
+    ``payload`` holds the study's fields (recipe, dataset, variants of the study, environment);
+    the rows are those on disk plus this one, which does not replace a finished row when it is
+    itself a snapshot of an unfinished run. Returns whether the row was written.
+    """
+    with _locked(out):
+        disk = json.loads(out.read_text()) if out.is_file() else {}
+        runs = disk.get("runs", {})
+        old = runs.get(label, {}).get(str(seed))
+        if old is not None and _finished(old) and not _finished(row):
+            return False
+        runs.setdefault(label, {})[str(seed)] = row
+        variants = payload["variants"]
+        payload = payload | {
+            "variants": {k: variants[k] for k in variants if k in runs},
+            "runs": runs,
+            "summary": summarise(runs),
+        }
+        if not all(_finished(r) for seeds in runs.values() for r in seeds.values()):
+            payload["unfinished"] = True
+            if "snapshot" in disk and "snapshot" not in payload:
+                payload["snapshot"] = disk["snapshot"]  # when the unfinished rows were taken
+        write_json(out, payload)
+    return True
+
+
 def summarise(runs: dict[str, dict[str, dict]]) -> dict[str, dict]:
     """Per variant: statistics of test AR@1, AR@1% and best validation AR@1 over its seeds, and
     the mean test AR@1's difference to the reference's. A difference counts (``exceeds_spread``)
@@ -174,6 +235,7 @@ def summarise(runs: dict[str, dict[str, dict]]) -> dict[str, dict]:
     out = {}
     ref = runs.get(REFERENCE, {})
     ref_ar = [r["test_ar_1"] for r in ref.values()]
+    ref_finished = all(_finished(r) for r in ref.values())
     for label, seeds in runs.items():
         ar = [r["test_ar_1"] for r in seeds.values()]
         if not ar:
@@ -186,10 +248,12 @@ def summarise(runs: dict[str, dict[str, dict]]) -> dict[str, dict]:
         }
         vals = [r["val_ar_1_best"] for r in seeds.values() if r["val_ar_1_best"] is not None]
         row["val_ar_1_best"] = _stats(vals) if vals else None
+        row["finished"] = all(_finished(r) for r in seeds.values())
         if label != REFERENCE and ref_ar:
             diff = row["test_ar_1"]["mean"] - statistics.fmean(ref_ar)
             row["diff_to_reference"] = diff
-            enough = len(ar) >= 3 and len(ref_ar) >= 3
+            # A run still training is no verdict: its figures will move.
+            enough = len(ar) >= 3 and len(ref_ar) >= 3 and row["finished"] and ref_finished
             spread = statistics.stdev(ar) + statistics.stdev(ref_ar) if enough else None
             row["spread_to_exceed"] = spread
             row["exceeds_spread"] = None if spread is None else abs(diff) > spread
@@ -211,6 +275,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--out", type=Path, help="JSON (default benchmarks/results/accuracy_STUDY.json)"
     )
+    ap.add_argument(
+        "--snapshot",
+        action="store_true",
+        help="train nothing: evaluate the started runs' best.pt as they stand (marked unfinished)",
+    )
     args = ap.parse_args(argv)
     recipe, dataset, seeds, variants = STUDIES[args.study]
     seeds = args.seeds or seeds
@@ -230,8 +299,19 @@ def main(argv: list[str] | None = None) -> int:
             f"{out} holds runs on --root {previous['dataset']['root']}; give that root, or "
             "another --out for a new study"
         )
-    runs: dict[str, dict[str, dict]] = previous.get("runs", {})
     env = environment(torch.device(args.device)) | {"started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    study = {
+        "benchmark": "accuracy",
+        "study": args.study,
+        "recipe": str(recipe.relative_to(REPO)),
+        "dataset": {"root": str(args.root), "test_set": dataset},
+        "variants": variants,
+        "reference": REFERENCE,
+        "environment": env,
+    }
+    if args.snapshot and previous.get("environment"):
+        # The table's command stays the study's; the snapshot says when and how it looked.
+        study |= {"environment": previous["environment"], "snapshot": env}
     # Each training gets its share of the cores (recorded in its config), resumed ones too.
     threads = max(1, (os.cpu_count() or 1) // args.jobs)
     lock = threading.Lock()
@@ -239,29 +319,23 @@ def main(argv: list[str] | None = None) -> int:
     def one(seed: int, label: str) -> None:
         run = args.runs / args.study / slug(label) / f"seed{seed}"
         print(f"{label}, seed {seed}:", flush=True)
-        train_run(recipe, args.root, run, variants[label], seed, args.device, threads)
-        with lock:  # one evaluation at a time, one writer of the JSON
-            r = runs.setdefault(label, {})[str(seed)] = evaluate_run(
-                run, args.root, dataset, args.device
-            )
+        if args.snapshot:
+            if not (run / "best.pt").is_file():
+                print(f"  {run}: no best.pt yet, skipped", flush=True)
+                return
+        else:
+            train_run(recipe, args.root, run, variants[label], seed, args.device, threads)
+        with lock:  # one evaluation at a time in this process
+            r = evaluate_run(run, args.root, dataset, args.device)
+            state = "" if _finished(r) else f", still training (epoch {r['epochs']})"
             print(
                 f"  {label}, seed {seed}: test AR@1 {r['test_ar_1']:.1f} (random weights "
                 f"{r['random_test_ar_1']:.1f}), best validation AR@1 {r['val_ar_1_best']}, "
-                f"{r['seconds']:.0f} s",
+                f"{r['seconds']:.0f} s{state}",
                 flush=True,
             )
-            payload = {
-                "benchmark": "accuracy",
-                "study": args.study,
-                "recipe": str(recipe.relative_to(REPO)),
-                "dataset": {"root": str(args.root), "test_set": dataset},
-                "variants": {k: variants[k] for k in variants if k in runs},
-                "reference": REFERENCE,
-                "environment": env,
-                "runs": runs,
-                "summary": summarise(runs),
-            }
-            write_json(out, payload)
+            if not record_run(out, label, seed, r, study):
+                print(f"  {out} holds the finished run: kept", flush=True)
 
     # Seed-major: every variant gets its first seed before any gets its second.
     order = [(seed, label) for seed in seeds for label in chosen]

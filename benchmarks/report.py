@@ -194,12 +194,17 @@ def _mean_sd(st: dict | None) -> str:
 
 
 def _epochs_note(runs: list[dict]) -> str:
-    """ " (30)", " (24-40; 2 of 3 converged)": the epochs the runs trained (rows written before
-    the study recorded them: nothing)."""
+    """ " (30)", " (24-40; 2 of 3 converged)", " (12 of at most 40; **still training**)": the
+    epochs the runs trained (rows written before the study recorded them: nothing)."""
     if not runs or any("epochs" not in r for r in runs):
         return ""
     lo, hi = min(r["epochs"] for r in runs), max(r["epochs"] for r in runs)
     note = f"{lo}" if lo == hi else f"{lo}-{hi}"
+    training = sum(not r.get("finished", True) for r in runs)
+    if training:
+        planned = max(r.get("planned_epochs", 0) for r in runs)
+        note += f" of at most {planned}" if planned else ""
+        note += "; **still training**" if training == len(runs) else f"; {training} still training"
     converged = sum(bool(r.get("converged")) for r in runs)
     if converged:
         note += (
@@ -212,9 +217,15 @@ def accuracy_table(payload: dict) -> str:
     """benchmarks/accuracy.py: test AR@1 per variant over seeds, against the reference."""
     env = payload["environment"]
     ds = payload["dataset"]
+    snap = payload.get("snapshot") if payload.get("unfinished") else None
+    taken = (
+        f"; rows still training: their best.pt as of {snap['started']} (`{snap['command']}`)"
+        if snap
+        else ""
+    )
     lines = [
         f"`{env['command']}` — recipe `{payload['recipe']}`, test runs of `{ds['root']}` "
-        f"({ds['test_set']}), torch {env['torch']}, {env['device']}",
+        f"({ds['test_set']}), torch {env['torch']}, {env['device']}{taken}",
         "",
         "| variant | overrides | seeds | test AR@1 (mean ± sd, range) | test AR@1% | random "
         "weights AR@1 | best validation AR@1 | vs " + payload["reference"] + " (spread to "
@@ -227,8 +238,11 @@ def accuracy_table(payload: dict) -> str:
             vs = "—"
         else:
             spread = row.get("spread_to_exceed")
+            ref_done = payload["summary"].get(payload["reference"], {}).get("finished", True)
             verdict = (
-                "fewer than 3 seeds"
+                "still training"
+                if not (row.get("finished", True) and ref_done)
+                else "fewer than 3 seeds"
                 if spread is None
                 else f"{spread:.1f}: " + ("exceeds" if row["exceeds_spread"] else "within")
             )

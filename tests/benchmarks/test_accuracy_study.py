@@ -177,3 +177,156 @@ def test_table_says_the_epochs_and_which_runs_converged():
     assert rows[4].startswith("| TransLoc3D | — | 3 | 52.0 ± 2.0 (50.0-54.0) |")
     assert rows[4].endswith("| 10.0 (38-40; 1 of 3 converged) |")
     assert rows[5].endswith("| 10.0 (40) |")
+
+
+def _row(ar, finished=True, epochs=40):
+    return {
+        "test_ar_1": ar,
+        "test_ar_1pct": ar,
+        "random_test_ar_1": 10.0,
+        "val_ar_1_best": ar + 1,
+        "seconds": 600.0,
+        "epochs": epochs,
+        "planned_epochs": 40,
+        "converged": False,
+        "finished": finished,
+    }
+
+
+STUDY = {
+    "benchmark": "accuracy",
+    "study": "full",
+    "recipe": "r.yaml",
+    "dataset": {"root": "d", "test_set": "synthetic"},
+    "variants": {"TransLoc3D": [], "MinkLoc3D": ["model=minkloc3d"]},
+    "reference": "TransLoc3D",
+    "environment": {"command": "python benchmarks/accuracy.py full", "torch": "2", "device": "cpu"},
+}
+
+
+def test_snapshots_merge_with_finished_rows_and_never_replace_them(tmp_path):
+    """A snapshot's row (a run still training) joins the finished rows on disk; a later
+    snapshot of a finished run is refused; the run's finished row replaces its snapshot."""
+    import json
+
+    out = tmp_path / "full.json"
+    assert accuracy.record_run(out, "MinkLoc3D", 0, _row(60.0), STUDY)
+    snap = {"command": "python benchmarks/accuracy.py full --snapshot", "started": "T1"}
+    assert accuracy.record_run(
+        out, "TransLoc3D", 0, _row(30.0, False, 12), STUDY | {"snapshot": snap}
+    )
+    data = json.loads(out.read_text())
+    assert sorted(data["runs"]) == ["MinkLoc3D", "TransLoc3D"] and data["unfinished"] is True
+    assert data["summary"]["TransLoc3D"]["finished"] is False
+    assert data["summary"]["MinkLoc3D"]["finished"] is True
+    assert data["summary"]["MinkLoc3D"]["diff_to_reference"] == pytest.approx(30.0)
+    assert data["summary"]["MinkLoc3D"]["exceeds_spread"] is None
+    # A snapshot of MinkLoc3D taken from a stale view does not replace its finished row.
+    assert not accuracy.record_run(out, "MinkLoc3D", 0, _row(1.0, False, 3), STUDY)
+    assert json.loads(out.read_text())["runs"]["MinkLoc3D"]["0"]["test_ar_1"] == 60.0
+    # The study's own write (no snapshot field) keeps when the unfinished rows were taken.
+    assert accuracy.record_run(out, "MinkLoc3D", 0, _row(61.0), STUDY)
+    assert json.loads(out.read_text())["snapshot"] == snap
+    # TransLoc3D ends: its finished row replaces the snapshot; nothing unfinished remains.
+    assert accuracy.record_run(out, "TransLoc3D", 0, _row(50.0, True, 33), STUDY)
+    data = json.loads(out.read_text())
+    assert "unfinished" not in data and "snapshot" not in data
+    assert data["runs"]["TransLoc3D"]["0"]["epochs"] == 33
+    assert data["summary"]["TransLoc3D"]["finished"] is True
+
+
+def test_unfinished_rows_get_no_verdict():
+    runs = {
+        "TransLoc3D": {str(s): _row(50.0 + s) for s in range(3)},
+        "w/o ARF": {str(s): _row(10.0 + s, finished=s != 2) for s in range(3)},
+    }
+    s = accuracy.summarise(runs)
+    assert s["w/o ARF"]["finished"] is False
+    assert s["w/o ARF"]["diff_to_reference"] == pytest.approx(-40.0)
+    assert s["w/o ARF"]["spread_to_exceed"] is None and s["w/o ARF"]["exceeds_spread"] is None
+    runs["w/o ARF"]["2"]["finished"] = True
+    assert accuracy.summarise(runs)["w/o ARF"]["exceeds_spread"] is True
+
+
+def test_table_marks_runs_still_training():
+    runs = {"TransLoc3D": {"0": _row(30.0, False, 12)}, "MinkLoc3D": {"0": _row(60.0)}}
+    snap = {"command": "python benchmarks/accuracy.py full --snapshot", "started": "2026-12-17"}
+    payload = STUDY | {
+        "runs": runs,
+        "summary": accuracy.summarise(runs),
+        "unfinished": True,
+        "snapshot": snap,
+    }
+    rows = report.accuracy_table(payload).splitlines()
+    assert rows[0].endswith(
+        "; rows still training: their best.pt as of 2026-12-17 "
+        "(`python benchmarks/accuracy.py full --snapshot`)"
+    )
+    assert rows[4].startswith("| TransLoc3D |")
+    assert rows[4].endswith("| 10.0 (12 of at most 40; **still training**) |")
+    assert rows[5].endswith("| +30.0 (still training) | 10.0 (40) |")
+    assert report._epochs_note([_row(1.0), _row(1.0, False, 12)]) == (
+        " (12-40 of at most 40; 1 still training)"
+    )
+
+
+def test_snapshot_trains_nothing_and_skips_runs_without_best(tmp_path, monkeypatch):
+    import json
+
+    def fail_train(*args, **kwargs):
+        raise AssertionError("a snapshot trains nothing")
+
+    evaluated = []
+
+    def fake_eval(run, root, dataset, device):
+        evaluated.append(run.parent.name)
+        return _row(30.0, finished=False, epochs=5)
+
+    monkeypatch.setattr(accuracy, "train_run", fail_train)
+    monkeypatch.setattr(accuracy, "evaluate_run", fake_eval)
+    runs = tmp_path / "runs"
+    (runs / "full" / "transloc3d" / "seed0").mkdir(parents=True)
+    (runs / "full" / "transloc3d" / "seed0" / "best.pt").write_bytes(b"")
+    (runs / "full" / "minkloc3d" / "seed0").mkdir(parents=True)  # started, no best.pt yet
+    out = tmp_path / "full.json"
+    argv = ["full", "--root", str(tmp_path), "--runs", str(runs), "--out", str(out)]
+    assert accuracy.main([*argv, "--snapshot"]) == 0
+    assert evaluated == ["transloc3d"]
+    data = json.loads(out.read_text())
+    assert list(data["runs"]) == ["TransLoc3D"] and data["unfinished"] is True
+    assert "snapshot" not in data  # nothing on disk before: its environment is the snapshot's
+
+
+def test_concurrent_writers_keep_each_others_rows(tmp_path):
+    """Two processes (a study and a snapshot) recording rows at once: none is lost."""
+    import json
+    import subprocess
+
+    out = tmp_path / "full.json"
+    code = (
+        "import sys, json; sys.path.insert(0, {bench!r}); import accuracy\n"
+        "study = json.loads({study!r})\n"
+        "for i in range(40):\n"
+        "    accuracy.record_run(__import__('pathlib').Path({out!r}), {label!r}, i, "
+        "json.loads({row!r}), study)\n"
+    )
+    bench = str(Path(accuracy.__file__).parent)
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                code.format(
+                    bench=bench,
+                    study=json.dumps(STUDY),
+                    out=str(out),
+                    label=label,
+                    row=json.dumps(_row(50.0)),
+                ),
+            ]
+        )
+        for label in ("TransLoc3D", "MinkLoc3D")
+    ]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    data = json.loads(out.read_text())
+    assert {k: len(v) for k, v in data["runs"].items()} == {"TransLoc3D": 40, "MinkLoc3D": 40}
