@@ -23,6 +23,31 @@ def _runs(ar):
     }
 
 
+def _row(ar, finished=True, epochs=40):
+    return {
+        "test_ar_1": ar,
+        "test_ar_1pct": ar,
+        "random_test_ar_1": 10.0,
+        "val_ar_1_best": ar + 1,
+        "seconds": 600.0,
+        "epochs": epochs,
+        "planned_epochs": 40,
+        "converged": False,
+        "finished": finished,
+    }
+
+
+STUDY = {
+    "benchmark": "accuracy",
+    "study": "full",
+    "recipe": "r.yaml",
+    "dataset": {"root": "d", "test_set": "synthetic"},
+    "variants": {"TransLoc3D": [], "MinkLoc3D": ["model=minkloc3d"]},
+    "reference": "TransLoc3D",
+    "environment": {"command": "python benchmarks/accuracy.py full", "torch": "2", "device": "cpu"},
+}
+
+
 def test_summarise_hand_worked():
     runs = {
         "TransLoc3D": _runs([50.0, 52.0, 54.0]),  # mean 52, sd 2
@@ -160,48 +185,11 @@ def test_table_says_the_epochs_and_which_runs_converged():
     for seeds in runs.values():
         for seed, r in seeds.items():
             r |= run(40 - int(seed), converged=seed == "1")
-    payload = {
-        "environment": {
-            "command": "python benchmarks/accuracy.py full",
-            "torch": "2",
-            "device": "cpu",
-        },
-        "dataset": {"root": "d", "test_set": "synthetic"},
-        "recipe": "r.yaml",
-        "reference": "TransLoc3D",
-        "variants": {"TransLoc3D": [], "MinkLoc3D": ["model=minkloc3d"]},
-        "runs": runs,
-        "summary": accuracy.summarise(runs),
-    }
+    payload = STUDY | {"runs": runs, "summary": accuracy.summarise(runs)}
     rows = report.accuracy_table(payload).splitlines()
     assert rows[4].startswith("| TransLoc3D | — | 3 | 52.0 ± 2.0 (50.0-54.0) |")
     assert rows[4].endswith("| 10.0 (38-40; 1 of 3 converged) |")
     assert rows[5].endswith("| 10.0 (40) |")
-
-
-def _row(ar, finished=True, epochs=40):
-    return {
-        "test_ar_1": ar,
-        "test_ar_1pct": ar,
-        "random_test_ar_1": 10.0,
-        "val_ar_1_best": ar + 1,
-        "seconds": 600.0,
-        "epochs": epochs,
-        "planned_epochs": 40,
-        "converged": False,
-        "finished": finished,
-    }
-
-
-STUDY = {
-    "benchmark": "accuracy",
-    "study": "full",
-    "recipe": "r.yaml",
-    "dataset": {"root": "d", "test_set": "synthetic"},
-    "variants": {"TransLoc3D": [], "MinkLoc3D": ["model=minkloc3d"]},
-    "reference": "TransLoc3D",
-    "environment": {"command": "python benchmarks/accuracy.py full", "torch": "2", "device": "cpu"},
-}
 
 
 def test_snapshots_merge_with_finished_rows_and_never_replace_them(tmp_path):
