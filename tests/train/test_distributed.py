@@ -56,7 +56,8 @@ def test_two_gloo_processes_equal_one_process(tiny_root, tmp_path, model):
     single = _run(cfg, tmp_path, 1, "single")
     double = _run(cfg, tmp_path, 2, "ddp")
     assert single["batch"] == double["batch"] == 10  # 5 clouds per rank
-    assert double["loss"] == pytest.approx(single["loss"], rel=1e-5)
+    # float32 sums in another order: 1.2e-5 measured on an AMD EPYC host, so not 1e-5.
+    assert double["loss"] == pytest.approx(single["loss"], rel=1e-4)
     assert single["grads"].keys() == double["grads"].keys()
     # float32 sums in another order: measured 1-4e-5.
     assert _max_rel(single["grads"], double["grads"]) < 2e-4
@@ -67,6 +68,7 @@ def test_two_gloo_processes_equal_one_process(tiny_root, tmp_path, model):
     off = cfg.replace(["distributed.sync_bn=false"])
     unsynced = _run(off, tmp_path, 2, "unsynced")
     assert _max_rel(single["grads"], unsynced["grads"]) > 1e-3
+    assert unsynced["loss"] != pytest.approx(single["loss"], rel=1e-4)
 
 
 def test_convert_sync_batchnorm_keeps_parameters_and_buffers():
