@@ -194,7 +194,7 @@ def _mean_sd(st: dict | None) -> str:
 
 
 def _epochs_note(runs: list[dict]) -> str:
-    """ " (30)", " (24-40; 2 of 3 converged)", " (12 of at most 40; **still training**)": the
+    """ " (30)", " (24-40; 2 of 3 converged)", " (12 of at most 40; **not finished**)": the
     epochs the runs trained (rows written before the study recorded them: nothing)."""
     if not runs or any("epochs" not in r for r in runs):
         return ""
@@ -204,7 +204,7 @@ def _epochs_note(runs: list[dict]) -> str:
     if training:
         planned = max(r.get("planned_epochs", 0) for r in runs)
         note += f" of at most {planned}" if planned else ""
-        note += "; **still training**" if training == len(runs) else f"; {training} still training"
+        note += "; **not finished**" if training == len(runs) else f"; {training} not finished"
     converged = sum(bool(r.get("converged")) for r in runs)
     if converged:
         note += (
@@ -219,7 +219,7 @@ def accuracy_table(payload: dict) -> str:
     ds = payload["dataset"]
     snap = payload.get("snapshot") if payload.get("unfinished") else None
     taken = (
-        f"; rows still training: their best.pt as of {snap['started']} (`{snap['command']}`)"
+        f"; rows not finished: their best.pt as of {snap['started']} (`{snap['command']}`)"
         if snap
         else ""
     )
@@ -240,7 +240,7 @@ def accuracy_table(payload: dict) -> str:
             spread = row.get("spread_to_exceed")
             ref_done = payload["summary"].get(payload["reference"], {}).get("finished", True)
             verdict = (
-                "still training"
+                "not finished"
                 if not (row.get("finished", True) and ref_done)
                 else "fewer than 3 seeds"
                 if spread is None

@@ -247,14 +247,14 @@ def test_table_marks_runs_still_training():
     }
     rows = report.accuracy_table(payload).splitlines()
     assert rows[0].endswith(
-        "; rows still training: their best.pt as of 2026-12-17 "
+        "; rows not finished: their best.pt as of 2026-12-17 "
         "(`python benchmarks/accuracy.py full --snapshot`)"
     )
     assert rows[4].startswith("| TransLoc3D |")
-    assert rows[4].endswith("| 10.0 (12 of at most 40; **still training**) |")
-    assert rows[5].endswith("| +30.0 (still training) | 10.0 (40) |")
+    assert rows[4].endswith("| 10.0 (12 of at most 40; **not finished**) |")
+    assert rows[5].endswith("| +30.0 (not finished) | 10.0 (40) |")
     assert report._epochs_note([_row(1.0), _row(1.0, False, 12)]) == (
-        " (12-40 of at most 40; 1 still training)"
+        " (12-40 of at most 40; 1 not finished)"
     )
 
 
