@@ -327,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
             train_run(recipe, args.root, run, variants[label], seed, args.device, threads)
         with lock:  # one evaluation at a time in this process
             r = evaluate_run(run, args.root, dataset, args.device)
-            state = "" if _finished(r) else f", still training (epoch {r['epochs']})"
+            state = "" if _finished(r) else f", not finished (epoch {r['epochs']})"
             print(
                 f"  {label}, seed {seed}: test AR@1 {r['test_ar_1']:.1f} (random weights "
                 f"{r['random_test_ar_1']:.1f}), best validation AR@1 {r['val_ar_1_best']}, "

@@ -200,11 +200,11 @@ def _epochs_note(runs: list[dict]) -> str:
         return ""
     lo, hi = min(r["epochs"] for r in runs), max(r["epochs"] for r in runs)
     note = f"{lo}" if lo == hi else f"{lo}-{hi}"
-    training = sum(not r.get("finished", True) for r in runs)
-    if training:
+    unfinished = sum(not r.get("finished", True) for r in runs)
+    if unfinished:
         planned = max(r.get("planned_epochs", 0) for r in runs)
         note += f" of at most {planned}" if planned else ""
-        note += "; **not finished**" if training == len(runs) else f"; {training} not finished"
+        note += "; **not finished**" if unfinished == len(runs) else f"; {unfinished} not finished"
     converged = sum(bool(r.get("converged")) for r in runs)
     if converged:
         note += (
