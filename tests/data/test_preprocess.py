@@ -7,6 +7,7 @@ import pytest
 
 from transloc3d.data.preprocess import (
     EmptySubmapError,
+    SparseSubmapError,
     SubmapPreprocess,
     clean_points,
     preprocess_points,
@@ -59,7 +60,7 @@ def test_crop_is_around_the_centre():
 
 
 def test_padding_counts_and_seed():
-    cfg = SubmapPreprocess(points=64, seed=3)
+    cfg = SubmapPreprocess(points=64, seed=3, min_points=1)
     pts = np.array([[0, 0, 0.0], [1, 0, 0.0], [0, 1, 0.0], [1, 1, 0.0]])
     pts = np.concatenate([pts, [[0.5, 0.5, 2.0], [0.2, 0.7, 3.0], [0.9, 0.1, 1.0]]])
     cloud, kept = preprocess_with_count(pts, cfg)
@@ -69,6 +70,12 @@ def test_padding_counts_and_seed():
     assert np.array_equal(cloud, again)
     other = preprocess_points(pts, cfg, rng=np.random.default_rng(4))
     assert not np.array_equal(cloud, other)
+    # By default an eighth of the points must be left: 3 of 64 would be padded 21-fold.
+    assert SubmapPreprocess(points=64).min_points == 8 and SubmapPreprocess().min_points == 512
+    with pytest.raises(SparseSubmapError, match=r"only 3 points left .* min_points = 8"):
+        preprocess_points(pts, SubmapPreprocess(points=64))
+    eight = np.concatenate([pts, np.c_[np.linspace(0.1, 0.9, 5), np.full(5, 0.4), np.full(5, 2.5)]])
+    assert preprocess_with_count(eight, SubmapPreprocess(points=64))[1] == 8
 
 
 @pytest.mark.parametrize(
@@ -89,8 +96,23 @@ def test_bad_input_is_refused(points, message):
 def test_config_round_trip_and_refusals():
     cfg = SubmapPreprocess(crop=20, ground=0.25, points=1024, seed=7)
     d = cfg.to_dict()
-    assert d == {"crop": 20.0, "ground": 0.25, "ground_cell": 2.0, "points": 1024, "seed": 7}
+    assert d == {
+        "crop": 20.0,
+        "ground": 0.25,
+        "ground_cell": 2.0,
+        "points": 1024,
+        "seed": 7,
+        "frame": "sensor",
+        "min_points": 128,
+    }
     assert SubmapPreprocess.from_dict(d) == cfg
+    # Written before the frame was recorded: those submaps were made in the world's axes.
+    legacy = {k: v for k, v in d.items() if k not in ("frame", "min_points")}
+    assert SubmapPreprocess.from_dict(legacy) == SubmapPreprocess(**legacy, frame="world")
+    with pytest.raises(ValueError, match="frame: 'camera' is not a frame convention"):
+        SubmapPreprocess(frame="camera")
+    with pytest.raises(ValueError, match="min_points: 2000 is not between 1 and points"):
+        SubmapPreprocess(points=1024, min_points=2000)
     with pytest.raises(ValueError, match="unknown keys sead, window"):
         SubmapPreprocess.from_dict({**d, "window": 20, "sead": 1})
     with pytest.raises(ValueError, match=r"SubmapPreprocess.points: 4096.5 is not an integer"):

@@ -8,56 +8,11 @@ import numpy as np
 import pytest
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Writer as Writer2
-from rosbags.typesys import Stores, get_typestore
+from tests.recordings import ROS1, ROS2, cloud_msg, ros_header
 
 from transloc3d.data import sequences as S
 from transloc3d.data.benchmark import load_benchmark, read_bin
 from transloc3d.data.rosbag import BagScans, pointcloud2_xyz, read_bag_poses
-
-ROS2 = get_typestore(Stores.ROS2_HUMBLE)
-ROS1 = get_typestore(Stores.ROS1_NOETIC)
-F32, F64 = 7, 8  # sensor_msgs/PointField datatypes
-
-
-def _header(store, ns, frame):
-    T = store.types
-    kw = {"stamp": T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)}
-    if "seq" in T["std_msgs/msg/Header"].__dataclass_fields__:  # ROS 1
-        kw["seq"] = 0
-    return T["std_msgs/msg/Header"](**kw, frame_id=frame)
-
-
-def _cloud_msg(store, ns, pts, frame="lidar", big=False, kind="f4", height=1, pad=0):
-    """A PointCloud2 with x, y, z of type ``kind`` at offsets 0, s, 2s, an intensity after them,
-    ``pad`` spare bytes per point and ``pad`` at the end of every row."""
-    T = store.types
-    size = np.dtype(kind).itemsize
-    step = 3 * size + 4 + pad
-    order = ">" if big else "<"
-    dtype = {
-        "names": ["x", "y", "z", "i"],
-        "formats": [order + kind] * 3 + [order + "f4"],
-        "offsets": [0, size, 2 * size, 3 * size],
-        "itemsize": step,
-    }
-    rec = np.zeros(len(pts), dtype=dtype)
-    rec["x"], rec["y"], rec["z"], rec["i"] = pts[:, 0], pts[:, 1], pts[:, 2], 0.5
-    width = len(pts) // height
-    rows = rec.tobytes()
-    row_bytes = width * step
-    data = b"".join(
-        rows[r * row_bytes : (r + 1) * row_bytes] + b"\xee" * pad for r in range(height)
-    )
-    PF = T["sensor_msgs/msg/PointField"]
-    code = {"f4": F32, "f8": F64}[kind]
-    fields = [PF(name=a, offset=k * size, datatype=code, count=1) for k, a in enumerate("xyz")]
-    fields.append(PF(name="intensity", offset=3 * size, datatype=F32, count=1))
-    return T["sensor_msgs/msg/PointCloud2"](
-        header=_header(store, ns, frame), height=height, width=width, fields=fields,
-        is_bigendian=big, point_step=step, row_step=row_bytes + pad,
-        data=np.frombuffer(data, np.uint8), is_dense=False,
-    )  # fmt: skip
-
 
 PTS = np.array([[1.0, 2.0, 3.0], [np.nan, 1.0, 1.0], [-4.5, 0.25, 7.0], [0.0, 0.0, 0.0]])
 KEPT = PTS[[0, 2]]  # the NaN point and the (0, 0, 0) no-return are dropped
@@ -68,20 +23,20 @@ KEPT = PTS[[0, 2]]  # the NaN point and the (0, 0, 0) no-return are dropped
     [(False, "f4", 1, 0), (True, "f4", 1, 0), (False, "f8", 2, 3), (True, "f8", 4, 16)],
 )
 def test_pointcloud2_fields_by_offset_and_type(big, kind, height, pad):
-    msg = _cloud_msg(ROS2, 5, PTS, big=big, kind=kind, height=height, pad=pad)
+    msg = cloud_msg(ROS2, 5, PTS, big=big, kind=kind, height=height, pad=pad)
     assert np.array_equal(pointcloud2_xyz(msg, "m"), KEPT)
 
 
 def test_pointcloud2_errors():
-    msg = _cloud_msg(ROS2, 5, PTS)
+    msg = cloud_msg(ROS2, 5, PTS)
     msg.fields[2].name = "w"
     with pytest.raises(ValueError, match=r"here: PointCloud2 lacks field\(s\) z"):
         pointcloud2_xyz(msg, "here")
-    msg = _cloud_msg(ROS2, 5, PTS)
+    msg = cloud_msg(ROS2, 5, PTS)
     msg.data = msg.data[:-1]
     with pytest.raises(ValueError, match="here: PointCloud2 data has 63 bytes, 64 needed"):
         pointcloud2_xyz(msg, "here")
-    msg = _cloud_msg(ROS2, 5, PTS)
+    msg = cloud_msg(ROS2, 5, PTS)
     msg.fields[0].offset = 14
     with pytest.raises(ValueError, match="field x at offset 14 overruns point_step 16"):
         pointcloud2_xyz(msg, "here")
@@ -118,9 +73,13 @@ def _lidar_rot(yaw):
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
-def _expected_submap(k, ns):
-    world = _objects(k) @ _lidar_rot(_lidar_xy_yaw(ns)[1]).T
-    centred = world - world.mean(0)
+def _expected_submap(k, ns, frame):
+    """Scan k's own points, turned by the LiDAR's yaw for the world frame (only the rotation
+    matters: the translation goes with the mean), zero mean, scaled into [-1, 1]."""
+    pts = _objects(k)
+    if frame == "world":
+        pts = pts @ _lidar_rot(_lidar_xy_yaw(ns)[1]).T
+    centred = pts - pts.mean(0)
     return centred / np.abs(centred).max()
 
 
@@ -141,7 +100,7 @@ def _odometry(store, ns):
         linear=V(x=0.0, y=0.0, z=0.0), angular=V(x=0.0, y=0.0, z=0.0)
     )
     return T["nav_msgs/msg/Odometry"](
-        header=_header(store, ns, "odom"), child_frame_id="base_link",
+        header=ros_header(store, ns, "odom"), child_frame_id="base_link",
         pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
         twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov),
     )  # fmt: skip
@@ -161,7 +120,7 @@ def _write_bag(path, ros1: bool, odom: bool, swap: bool = False):
         c = w.add_connection("/points", kind, typestore=store)
         for i, k in enumerate(order):
             pts = np.concatenate([GROUND, _objects(k)])
-            msg = _cloud_msg(store, SCAN_NS[k], pts, "lidar", pad=4)
+            msg = cloud_msg(store, SCAN_NS[k], pts, "lidar", pad=4)
             w.write(c, T0 + i * 10**8 + 5 * 10**7, ser(msg, kind))  # received 43 ms later
         if odom:
             kind = "nav_msgs/msg/Odometry"
@@ -172,7 +131,7 @@ def _write_bag(path, ros1: bool, odom: bool, swap: bool = False):
     return path
 
 
-def _check_prepared(out, run):
+def _check_prepared(out, run, frame):
     bench = load_benchmark(out, "sequences")
     sub = bench.run(run).test
     assert sub.timestamps == tuple(str(ns // 1000) for ns in SCAN_NS[1:])
@@ -181,7 +140,7 @@ def _check_prepared(out, run):
     assert np.allclose(sub.positions, [(y, x) for x, y in expected], atol=1e-6)
     for k, ts in enumerate(sub.timestamps, 1):
         cloud = read_bin(out / sub.folder / f"{ts}.bin")
-        assert np.allclose(cloud, _expected_submap(k, SCAN_NS[k]), atol=1e-6), k
+        assert np.allclose(cloud, _expected_submap(k, SCAN_NS[k], frame), atol=1e-6), k
 
 
 def test_ros2_bag_with_odometry(tmp_path, cli_main, capsys):
@@ -189,14 +148,14 @@ def test_ros2_bag_with_odometry(tmp_path, cli_main, capsys):
     out = tmp_path / "bench"
     argv = ["prepare-sequence", "--format", "rosbag", "--scans", str(bag), "--topic", "/points"]
     argv += ["--odom-topic", "/odom", "--out", str(out), "--run", "r0", "--single-scan"]
-    argv += ["--spacing", "1"]
+    argv += ["--spacing", "1", "--frame", "world"]
     assert cli_main(argv) == 2  # the odometry poses base_link, the scans are in lidar
     err = capsys.readouterr().err
     assert "/odom gives poses of 'base_link', the scans are in 'lidar'" in err
     assert "--extrinsic x y z qx qy qz qw" in err
     assert cli_main(argv + ["--extrinsic", *map(str, EXTRINSIC)]) == 0
     assert "dropped 1 scans before the first pose and 0 after" in capsys.readouterr().out
-    _check_prepared(out, "r0")
+    _check_prepared(out, "r0", "world")
     assert cli_main(["prepare", "--root", str(out), "--no-pickles"]) == 0
     info = S.read_sequence_info(out / "sequences")["runs"]["r0"]
     assert info["odom_child_frame"] == "base_link" and info["frame_id"] == "lidar"
@@ -216,7 +175,7 @@ def test_ros1_bag_with_tum_poses(tmp_path, cli_main):
     argv = ["prepare-sequence", "--format", "rosbag", "--scans", str(bag), "--topic", "/points"]
     argv += ["--poses", str(tmp_path / "tum.txt"), "--out", str(out), "--run", "r1"]
     assert cli_main(argv + ["--single-scan", "--spacing", "1"]) == 0
-    _check_prepared(out, "r1")
+    _check_prepared(out, "r1", "sensor")  # the default frame: each scan as the LiDAR saw it
     assert cli_main(["prepare", "--root", str(out), "--no-pickles"]) == 0
 
 

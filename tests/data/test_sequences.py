@@ -14,6 +14,7 @@ import json
 import numpy as np
 import pytest
 from pypcd4 import Encoding, PointCloud
+from tests.recordings import KITTI_TR
 
 from transloc3d.data import sequences as S
 from transloc3d.data.benchmark import load_benchmark, read_bin, validate_bins
@@ -44,9 +45,11 @@ def _pose(x, y, yaw_deg=0.0):
     return m
 
 
-def _expected_submap(k: int, pose: np.ndarray) -> np.ndarray:
-    world = _objects(k) @ pose[:3, :3].T + pose[:3, 3]
-    centred = world - world.mean(0)
+def _expected_submap(k: int, pose: np.ndarray, frame: str = "world") -> np.ndarray:
+    """Scan k's own points in the world (``world``) or as the sensor saw them (``sensor``),
+    zero mean, scaled into [-1, 1]."""
+    pts = _objects(k) @ pose[:3, :3].T + pose[:3, 3] if frame == "world" else _objects(k)
+    centred = pts - pts.mean(0)
     return centred / np.abs(centred).max()
 
 
@@ -91,13 +94,21 @@ def test_unpadded_names_each_scan_at_its_own_pose(tmp_path, cli_main):
     expected_ne = [(m[1, 3], m[0, 3]) for m in poses]  # northing = y, easting = x
     assert np.allclose(positions, expected_ne, atol=1e-9)
     for k in range(12):
-        assert np.allclose(clouds[k], _expected_submap(k, poses[k]), atol=1e-9), k
-    # The recogniser's path: the raw first scan (at the origin, level) gives the same submap.
-    assert np.array_equal(clouds[0], preprocess_points(read_pcd(seq / "0.pcd"), SubmapPreprocess()))
+        # The default frame is the sensor's: each submap is its scan as the LiDAR saw it, and
+        # exactly what the recogniser makes of that raw scan.
+        assert np.allclose(clouds[k], _expected_submap(k, poses[k], "sensor"), atol=1e-9), k
+        raw = preprocess_points(read_pcd(seq / f"{k}.pcd"), SubmapPreprocess())
+        assert np.array_equal(clouds[k], raw), k
     info = json.loads((out / "sequences" / S.SEQUENCE_FILE).read_text())
     assert info["config"]["preprocess"] == SubmapPreprocess().to_dict()
     assert info["runs"]["r0"]["pairing"] == "order" and info["runs"]["r0"]["scans_used"] == 12
     _prepare_accepts(cli_main, out)
+    # The world frame: each scan turned by its pose's rotation.
+    assert cli_main([*argv, "--dataset", "w", "--frame", "world"]) == 0
+    _, _, clouds = _prepared(out, "r0", "w")
+    for k in range(12):
+        assert np.allclose(clouds[k], _expected_submap(k, poses[k]), atol=1e-9), k
+    assert S.read_sequence_info(out / "w")["config"]["preprocess"]["frame"] == "world"
 
 
 def _ns_text(ns: int) -> str:
@@ -109,7 +120,7 @@ def test_timestamp_names_matched_to_tum_poses_by_time(tmp_path, cli_main, capsys
     13 ms: each scan gets the pose interpolated at its own time; the scans before the first and
     after the last pose are dropped, with a note."""
     t0 = 1571647000 * 10**9
-    v, yaw = 100.0, 30.0  # m/s along the heading, degrees
+    v, yaw = 30.0, 30.0  # m/s along the heading, degrees
     heading = np.array([np.cos(np.radians(yaw)), np.sin(np.radians(yaw))])
 
     def pose_at(ns):
@@ -132,8 +143,8 @@ def test_timestamp_names_matched_to_tum_poses_by_time(tmp_path, cli_main, capsys
     rng = np.random.default_rng(0)
     (tmp_path / "tum.txt").write_text("\n".join(lines[i] for i in rng.permutation(31)) + "\n")
     out = tmp_path / "bench"
-    argv = _argv("pcd", seq, tmp_path / "tum.txt", out, "r0", "--single-scan", "--spacing", "5")
-    assert cli_main(argv) == 0
+    argv = _argv("pcd", seq, tmp_path / "tum.txt", out, "r0", "--single-scan", "--spacing", "1.5")
+    assert cli_main([*argv, "--frame", "world"]) == 0
     assert "dropped 1 scans before the first pose and 1 after the last" in capsys.readouterr().out
     stamps, positions, clouds = _prepared(out, "r0")
     assert stamps == tuple(str(ns // 1000) for ns in scan_ns[1:11])  # integer microseconds
@@ -165,8 +176,7 @@ def test_gap_in_the_poses_is_refused(tmp_path):
     assert np.allclose(seq.mats[:, 0, 3], [0, 10, 20, 30])  # interpolated across the gap
 
 
-# Velodyne -> camera as in KITTI: camera x right, y down, z forward.
-TR = np.array([[0, -1, 0, 0], [0, 0, -1, -0.08], [1, 0, 0, -0.27], [0, 0, 0, 1.0]])
+TR = KITTI_TR  # velodyne -> camera: camera x right, y down, z forward
 
 
 def _write_kitti_scans(root, velo_poses, scans):
@@ -193,7 +203,8 @@ def test_kitti_needs_calib_and_then_travels_in_the_ground_plane(tmp_path, cli_ma
     err = capsys.readouterr().err
     assert "KITTI poses are camera poses" in err and "--calib <sequence>/calib.txt" in err
     assert not (out / "sequences" / "k0").exists()
-    assert cli_main(argv + ["--spacing", "2", "--calib", str(seq / "calib.txt")]) == 0
+    calib = ["--calib", str(seq / "calib.txt"), "--frame", "world"]
+    assert cli_main(argv + ["--spacing", "2", *calib]) == 0
     stamps, positions, clouds = _prepared(out, "k0")
     assert np.allclose(positions, [[0, 0], [0, 4], [12, 4]], atol=1e-6)  # (northing, easting)
     for k in range(3):
@@ -238,12 +249,14 @@ def test_kitti_windows(tmp_path, cli_main):
     windows = S.sequence_windows(loaded.mats, cfg)
     assert [c for c, _ in windows] == [10, 15, 20]  # centres every 5 m, 10 m from either end
     assert windows[0][1] == list(range(0, 20))
-    pts = S.window_points(loaded, windows[0][1], {})
-    kept = clean_points(pts, cfg.preprocess(), centre=loaded.mats[10][:2, 3])
+    # The window in the frame of its central scan (sensor at x = 10): the world shifted by -10.
+    pts = S.window_points(loaded, 10, windows[0][1], cfg.frame, {})
+    kept = clean_points(pts, cfg.preprocess())
     assert (kept[:, 2] > -1.73 + 0.3).all()  # the ground is gone, the wall and poles are kept
     assert np.isclose(kept[:, 1], 6.0, atol=1e-5).sum() > 1000
     assert np.isclose(kept[:, 1], -4.0, atol=1e-5).sum() > 100
-    assert (np.abs(kept[:, 0] - 10.0) <= 15.0).all()
+    assert (np.abs(kept[:, 0]) <= 15.0).all()
+    assert np.isclose(kept[:, 0] % 8.0, 6.0, atol=1e-4).sum() > 100  # poles at x = 0, 8, ... - 10
 
     out = tmp_path / "bench"
     argv = _argv(
@@ -259,9 +272,7 @@ def test_kitti_windows(tmp_path, cli_main):
     assert stamps == ("1000000", "1500000", "2000000")
     assert np.allclose(positions, [[0, 10], [0, 15], [0, 20]], atol=1e-6)  # northing, easting
     # The first window's submap is preprocess_points of its points with a fresh generator.
-    assert np.array_equal(
-        clouds[0], preprocess_points(pts, cfg.preprocess(), loaded.mats[10][:2, 3])
-    )
+    assert np.array_equal(clouds[0], preprocess_points(pts, cfg.preprocess()))
     sets = build_test_sets(out, "sequences", use_cache=False)
     assert sets.run_names == ["seq00", "seq01"]
     # the same trajectory twice: each query's neighbours within 25 m in the other run
@@ -328,7 +339,8 @@ def test_ply_sequence(tmp_path, cli_main):
         "\n".join(" ".join(f"{v:.12g}" for v in m.ravel()) for m in poses) + "\n"
     )
     out = tmp_path / "bench"
-    assert cli_main(_argv("ply", seq, tmp_path / "poses.txt", out, "r", "--single-scan")) == 0
+    argv = _argv("ply", seq, tmp_path / "poses.txt", out, "r", "--single-scan", "--frame", "world")
+    assert cli_main(argv) == 0
     _, positions, clouds = _prepared(out, "r")
     assert np.allclose(positions, [[0, 0], [10, 0], [20, 0]], atol=1e-9)
     for k in range(3):
@@ -354,5 +366,24 @@ def test_bad_sequences_are_refused(tmp_path):
     (tmp_path / "two.txt").write_text((_pose_line(_pose(0, 0)) + "\n") * 2)
     with pytest.raises(ValueError, match="1.pcd is not later than 0.pcd"):
         S.load_sequence("pcd", seq, tmp_path / "two.txt", times=tmp_path / "t.txt")
-    with pytest.raises(ValueError, match="window .* and spacing .* must be positive"):
+    with pytest.raises(ValueError, match=r"spacing \(0\) between windows must be positive"):
         S.SequenceConfig(spacing=0)
+    with pytest.raises(ValueError, match=r"window \(0\) must be a positive"):
+        S.SequenceConfig(window=0)
+    assert S.SequenceConfig(single_scan=True).spacing == 0  # every scan
+    assert S.SequenceConfig().spacing == 10
+
+
+def test_help_shows_the_defaults(cli_main, capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["prepare-sequence", "--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    for shown in (
+        "half-size of the horizontal box, m (default: 25.0)",
+        "(default: sensor)",
+        "(default: 512)",
+        "0, every scan, with --single-scan",
+        "(default: 0.1)",
+    ):
+        assert shown in text, shown
+    assert "(default: None)" not in text and "(default: False)" not in text

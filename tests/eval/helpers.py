@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tests.recordings import write_pcd  # noqa: F401 (the street tests write PCD through it)
 from transloc3d.data.benchmark import DatasetLayout, FolderSpec, write_bin, write_locations_csv
 from transloc3d.data.protocol import write_protocol_file
 from transloc3d.models import build_model
@@ -79,26 +80,22 @@ def street_world(rng) -> np.ndarray:
     return np.concatenate([ground, *walls, poles])
 
 
-def write_pcd(path: Path, pts: np.ndarray) -> None:
-    """A binary PCD file of x, y, z float32 points."""
-    head = (
-        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
-        f"WIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\nDATA binary\n"
-    )
-    path.write_bytes(head.encode() + pts.astype("<f4").tobytes())
-
-
 def street_scan(world: np.ndarray, x: float) -> np.ndarray:
     """What a sensor 1.8 m above the street at (x, 0) sees within 30 m, in its own frame."""
     return world[np.abs(world[:, 0] - x) < 30] - [x, 0.0, 1.8]
 
 
-def prepare_street_sequence(tmp_path: Path, cli_main) -> tuple[Path, np.ndarray, np.ndarray]:
+def prepare_street_sequence(
+    tmp_path: Path, cli_main, back: bool = True
+) -> tuple[Path, np.ndarray, np.ndarray]:
     """PCD scans driving out along the street and back (x = 0, 10, ..., 60, 50, ..., 0, a scan
-    every 5 s from t = 100 s) with TUM poses, through `transloc3d prepare-sequence`
-    (--single-scan): returns the prepared run folder, the scans' x and their times."""
+    every 5 s from t = 100 s; ``back=False``: out only) with TUM poses, through `transloc3d
+    prepare-sequence` (--single-scan): returns the prepared run folder, the scans' x and their
+    times."""
     world = street_world(np.random.default_rng(0))
-    xs = np.concatenate([np.arange(0, 61, 10), np.arange(50, -1, -10)]).astype(float)
+    xs = np.arange(0, 61, 10).astype(float)
+    if back:
+        xs = np.concatenate([xs, np.arange(50, -1, -10)])
     times = 100.0 + 5.0 * np.arange(len(xs))
     scans = tmp_path / "scans"
     scans.mkdir()

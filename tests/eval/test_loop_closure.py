@@ -10,6 +10,7 @@ import pytest
 
 from tests.eval.helpers import make_checkpoint, prepare_street_sequence
 from transloc3d.eval.loop_closure import LoopClosureParams, loop_closure
+from transloc3d.retrieval.index import PlaceIndex
 
 # Eight scans, 10 s apart, on the x axis (metres); 1-D descriptors.  Window 30 s, 3 m, 20 m.
 #   scan  t   x    desc  candidates (t <= t_i - 30)  top-1 (desc distance)  metres  revisit?
@@ -108,8 +109,12 @@ def test_cli_loop_closure_on_a_prepared_pcd_sequence(tmp_path, cli_main, capsys)
     text = capsys.readouterr().out
     assert ">= 30 s older" in text and "within 3 m" in text and "beyond 20 m" in text
     assert "F1-max" in text and "recall at 100 % precision" in text
+    # The frame is stated on the protocol line: the sequence's, sensor by default.
+    protocol = next(line for line in text.splitlines() if line.startswith("protocol:"))
+    assert "; frame: sensor: each submap in the frame of its own central scan" in protocol
     doc = json.loads(res_json.read_text())
     assert doc["protocol"]["time_window_s"] == 30.0 and doc["scans"] == len(xs)
+    assert doc["protocol"]["frame"] == "sensor" and doc["measurable"] is True
     # Queries: scans at least 30 s after the first (t >= 130 s: the way back from x = 60).
     q = np.array(doc["matches"]["query"])
     assert q.tolist() == list(range(6, len(xs)))
@@ -142,3 +147,44 @@ def test_cli_loop_closure_names_a_folder_that_is_no_sequence(tmp_path, cli_main,
     args = ["loop-closure", "--checkpoint", str(ckpt), "--sequence", str(tmp_path / "empty")]
     assert cli_main(args) == 2
     assert str(tmp_path / "empty") in capsys.readouterr().err
+
+
+def test_cli_loop_closure_without_a_revisit_says_there_is_nothing_to_measure(
+    tmp_path, cli_main, capsys
+):
+    run_dir, _, _ = prepare_street_sequence(tmp_path, cli_main, back=False)  # out only
+    capsys.readouterr()
+    ckpt = make_checkpoint(tmp_path / "m.pt")
+    png = tmp_path / "pr.png"
+    args = ["loop-closure", "--checkpoint", str(ckpt), "--sequence", str(run_dir), "--quiet"]
+    args += ["--plot", str(png), "--json"]
+    assert cli_main([*args, str(tmp_path / "lc.json")]) == 0
+    out, err = capsys.readouterr()
+    assert "nothing to measure: no query has a true revisit" in out and "F1-max 0" not in out
+    assert "plot: not written" in err and not png.exists()
+    doc = json.loads((tmp_path / "lc.json").read_text())
+    assert doc["measurable"] is False and doc["revisits"] == 0
+
+
+def test_cli_loop_closure_saves_its_threshold_in_an_index(tmp_path, cli_main, capsys):
+    run_dir, xs, _ = prepare_street_sequence(tmp_path, cli_main)
+    ckpt = make_checkpoint(tmp_path / "m.pt")
+    index = tmp_path / "street.npz"
+    build = ["index", "build", "--checkpoint", str(ckpt), "--sequence", str(run_dir)]
+    assert cli_main([*build, "--out", str(index), "--quiet"]) == 0
+    capsys.readouterr()
+    lc = ["loop-closure", "--checkpoint", str(ckpt), "--sequence", str(run_dir), "--quiet"]
+    lc_json = ["--json", str(tmp_path / "lc.json")]
+    assert cli_main([*lc, *lc_json, "--save-threshold", str(index)]) == 0
+    doc = json.loads((tmp_path / "lc.json").read_text())
+    saved = PlaceIndex.load(index)
+    assert saved.threshold == doc["f1_threshold"] and doc["f1_threshold"] is not None
+    assert saved.threshold_source.startswith(f"loop-closure F1-max on {run_dir}")
+    assert f"match threshold {doc['f1_threshold']:.4g} (F1-max) saved in" in capsys.readouterr().out
+    # Another checkpoint's index cannot take it: its distances mean something else.
+    other = make_checkpoint(tmp_path / "o.pt", seed=1)
+    other_index = tmp_path / "other.npz"
+    build[3] = str(other)
+    assert cli_main([*build, "--out", str(other_index), "--quiet"]) == 0
+    assert cli_main([*lc, "--save-threshold", str(other_index)]) == 2
+    assert "distances of different weights are not comparable" in capsys.readouterr().err

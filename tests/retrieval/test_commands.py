@@ -164,3 +164,54 @@ def test_build_errors(bench, ckpt, tmp_path, cli_main, capsys):
     err = _cli_error(cli_main, capsys, [*base, "--sequence", str(tmp_path)])
     assert str(tmp_path) in err and "prepare-sequence" in err
     assert not (tmp_path / "i.npz").exists()
+
+
+def _street_index(tmp_path, cli_main, *options):
+    """The street sequence prepared and indexed by a random tiny model: (index, checkpoint)."""
+    run_dir, _, _ = prepare_street_sequence(tmp_path, cli_main)
+    ckpt = make_checkpoint(tmp_path / "m.pt", 0)
+    out = tmp_path / "street.npz"
+    args = ["index", "build", "--checkpoint", str(ckpt), "--sequence", str(run_dir)]
+    assert cli_main([*args, "--out", str(out), "--quiet", *options]) == 0
+    return out, ckpt
+
+
+def test_query_marks_known_and_unknown_places(tmp_path, cli_main, capsys):
+    out, ckpt = _street_index(tmp_path, cli_main, "--max-distance", "0.001")
+    text = capsys.readouterr().out
+    assert "frame: sensor: each submap in the frame of its own central scan" in text
+    assert "match threshold 0.001 (set by hand (index build --max-distance))" in text
+    world = street_world(np.random.default_rng(0))
+    scans = tmp_path / "q"
+    scans.mkdir()
+    write_pcd(scans / "at30.pcd", street_scan(world, 30.0))  # a place of the database
+    write_pcd(scans / "at35.pcd", street_scan(world, 35.0))  # between two places
+    q = ["index", "query", "--index", str(out), "--checkpoint", str(ckpt), str(scans), "-k", "1"]
+    assert cli_main([*q, "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["threshold"] == 0.001 and doc["frame"] == "sensor"
+    assert [x["matches"][0]["known"] for x in doc["queries"]] == [True, False]
+    assert cli_main(q) == 0
+    table = capsys.readouterr().out
+    assert "at35.pcd  (not a known place: the nearest is beyond the match threshold)" in table
+    assert cli_main([*q, "--json", "--max-distance", "100"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [x["matches"][0]["known"] for x in doc["queries"]] == [True, True]
+
+
+def test_query_from_stdin_answers_each_line(tmp_path, cli_main, capsys, monkeypatch):
+    import io
+
+    out, ckpt = _street_index(tmp_path, cli_main)
+    capsys.readouterr()
+    world = street_world(np.random.default_rng(0))
+    write_pcd(tmp_path / "at30.pcd", street_scan(world, 30.0))
+    lines = f"{tmp_path / 'at30.pcd'}\n\n{tmp_path / 'missing.pcd'}\n{tmp_path / 'at30.pcd'}\n"
+    monkeypatch.setattr("sys.stdin", io.StringIO(lines))
+    q = ["index", "query", "--index", str(out), "--checkpoint", str(ckpt), "--stdin", "--json"]
+    assert cli_main([*q, "-k", "1"]) == 0
+    got, err = capsys.readouterr()
+    answers = [json.loads(line) for line in got.splitlines()]
+    assert len(answers) == 2 and answers[0] == answers[1]  # one bad line does not end it
+    assert answers[0]["matches"][0]["distance"] == pytest.approx(0, abs=1e-5)
+    assert "missing.pcd" in err

@@ -121,3 +121,37 @@ def test_an_empty_database_and_an_index_without_preprocessing(ckpt, tmp_path):
     bare = PlaceRecognizer(model, index)
     with pytest.raises(CloudError, match="records no preprocessing for raw scans"):
         bare.query(street_scan(WORLD, 0.0))
+
+
+def test_a_match_threshold_tells_known_places_from_unknown_ones(rec, tmp_path, ckpt):
+    at40, elsewhere = street_scan(WORLD, 40.0), street_scan(WORLD, 20.0)  # 20 m: not a place
+    d_self = rec.query(at40, k=1)[0].distance
+    d_other = rec.query(elsewhere, k=1)[0].distance
+    assert d_self < 1e-4 < d_other
+    with pytest.raises(PlaceIndexError, match="no match threshold, so no way to tell"):
+        rec.recognise(at40)
+    assert rec.query(at40, k=1)[0].known is None  # no threshold: no verdict
+    limit = d_other / 2
+    assert rec.recognise(at40, threshold=limit).entry == 1
+    assert rec.recognise(elsewhere, threshold=limit) is None  # not a known place
+    # Stored in the index, it travels with the file.
+    rec.index.set_threshold(limit, "set by a test")
+    path = rec.save(tmp_path / "map.npz")
+    back = PlaceRecognizer.load(path, ckpt)
+    assert back.index.threshold == limit and back.index.threshold_source == "set by a test"
+    matches = back.query(elsewhere, k=3)
+    assert [m.known for m in matches] == [m.distance <= limit for m in matches]
+    assert not matches[0].known and matches[0].to_dict()["known"] is False
+    assert back.recognise(at40).meta.timestamp == 40
+    assert back.query(elsewhere, k=1, threshold=2 * d_other)[0].known  # an override
+    for bad in (-1.0, float("nan"), "0.5"):
+        with pytest.raises(ValueError, match="match threshold"):
+            back.index.set_threshold(bad)
+    rec.index.set_threshold(None)
+
+
+def test_a_nearly_empty_scan_is_refused(rec):
+    few = np.array([[1.0, 2.0, 3.0], [2.0, 1.0, 2.5]])  # two points above a plain ground
+    ground = np.c_[np.random.default_rng(0).uniform(-20, 20, (3000, 2)), np.full(3000, -1.8)]
+    with pytest.raises(CloudError, match=r"sparse.pcd: only 2 points left .* min_points = 512"):
+        rec.query(np.concatenate([ground, few]), name="sparse.pcd")

@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from transloc3d.data.frames import FRAMES
+
 
 def register(subparsers) -> None:
     """Add this stage's subcommands to the `transloc3d` parser."""
@@ -45,8 +47,8 @@ def register(subparsers) -> None:
         help="turn a KITTI / PCD / PLY / ROS bag sequence into benchmark submaps",
         description="Cut a LiDAR sequence into submaps in the benchmark format:\n"
         "OUT/<dataset>/<run>/<folder>/<timestamp>.bin + positions CSV, sequence.json (the\n"
-        "preprocessing, for queries prepared alike) and protocol.json.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "frame and preprocessing, for queries prepared alike) and protocol.json.",
+        formatter_class=_DefaultsAndRawDescription,
         epilog=_SEQUENCE_EPILOG,
     )
     q.add_argument("--format", required=True, choices=("kitti", "pcd", "ply", "rosbag"))
@@ -56,47 +58,98 @@ def register(subparsers) -> None:
         type=Path,
         help="folder of scans (KITTI: velodyne/); rosbag: the bag (ROS 1 .bag, ROS 2 folder)",
     )
-    q.add_argument("--poses", type=Path, help="poses file (KITTI poses.txt, 4 x 4 or TUM)")
-    q.add_argument("--calib", type=Path, help="KITTI calib.txt (Tr: velodyne -> camera), required")
-    q.add_argument("--times", type=Path, help="scan times in seconds, one a line (KITTI times.txt)")
-    q.add_argument("--topic", help="rosbag: the sensor_msgs/PointCloud2 topic")
-    q.add_argument("--odom-topic", help="rosbag: nav_msgs/Odometry (or PoseStamped) topic")
-    q.add_argument(
-        "--extrinsic",
-        nargs=7,
-        type=float,
-        metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
-        help="the LiDAR's pose in the posed frame (odometry's child frame); default: the same",
-    )
-    q.add_argument(
-        "--pose-tolerance",
-        type=float,
-        default=0.1,
-        help="seconds between a scan and a pose for them to match (default 0.1)",
-    )
+    add_pose_source_options(q)
     q.add_argument("--out", required=True, type=Path, help="benchmark root to write into")
-    q.add_argument("--dataset", default="sequences")
+    q.add_argument("--dataset", default="sequences", help="dataset folder under OUT")
     q.add_argument("--run", required=True, help="run name (one folder per sequence)")
     q.add_argument("--window", type=float, default=20.0, help="trajectory metres per submap")
-    q.add_argument("--spacing", type=float, default=10.0, help="metres between submaps")
+    q.add_argument(
+        "--spacing",
+        type=float,
+        help="metres between submaps (default: 10 between windows; 0, every scan, with "
+        "--single-scan)",
+    )
     q.add_argument("--single-scan", action="store_true", help="one scan per submap, no windows")
+    q.add_argument(
+        "--frame",
+        default="sensor",
+        choices=FRAMES,
+        help="the submaps' frame: sensor (each in the frame of its central scan, as a raw query "
+        "scan is) or world (the world's axes: queries then need their pose's rotation)",
+    )
     q.add_argument("--crop", type=float, default=25.0, help="half-size of the horizontal box, m")
     q.add_argument("--ground", type=float, default=0.3, help="ground removal threshold, m")
     q.add_argument("--ground-cell", type=float, default=2.0, help="ground estimate grid cell, m")
-    q.add_argument("--seed", type=int, default=0)
+    q.add_argument(
+        "--min-points",
+        type=int,
+        default=512,
+        help="submaps with fewer points left after cropping and ground removal are skipped",
+    )
+    q.add_argument("--seed", type=int, default=0, help="resampling seed")
+    q.add_argument(
+        "--no-checks",
+        action="store_true",
+        help="skip the plausibility checks of the poses (speed, scale, the ground's tilt)",
+    )
     q.set_defaults(func=_cmd_prepare_sequence)
 
 
+#: argparse settings of an option taking a pose as 7 numbers (formats.pose_from_values).
+POSE_VALUES = {"nargs": 7, "type": float, "metavar": ("X", "Y", "Z", "QX", "QY", "QZ", "QW")}
+
+
+def add_pose_source_options(parser) -> None:
+    """The options that give a sequence's scans their poses (``load_sequence``'s arguments):
+    --poses, --calib, --times, --topic, --odom-topic, --extrinsic, --pose-tolerance. Shared by
+    prepare-sequence and `index query`, which pair scans with poses the same way."""
+    parser.add_argument("--poses", type=Path, help="poses file (KITTI poses.txt, 4 x 4 or TUM)")
+    parser.add_argument("--calib", type=Path, help="KITTI calib.txt (Tr: velodyne -> camera)")
+    parser.add_argument("--times", type=Path, help="scan times, one a line (KITTI times.txt)")
+    parser.add_argument("--topic", help="rosbag: the sensor_msgs/PointCloud2 topic")
+    parser.add_argument("--odom-topic", help="rosbag: nav_msgs/Odometry (or PoseStamped) topic")
+    parser.add_argument(
+        "--extrinsic",
+        **POSE_VALUES,
+        help="the LiDAR's pose in the posed frame (odometry's child frame); default: the same",
+    )
+    parser.add_argument(
+        "--pose-tolerance",
+        type=float,
+        default=0.1,
+        help="seconds between a scan and a pose for them to match (default: 0.1)",
+    )
+
+
+class _DefaultsAndRawDescription(argparse.RawDescriptionHelpFormatter):
+    """Each option's default after its help (where it has one worth showing: not None, not a
+    flag's False); the description and epilog printed as written."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        hidden = action.default is None or action.default is False
+        if not hidden and action.default != argparse.SUPPRESS and "(default" not in text:
+            text += f" (default: {action.default})"
+        return text
+
+
 _SEQUENCE_EPILOG = """\
+submap frames (--frame, recorded in sequence.json and in indexes built from the sequence):
+  sensor  each submap in the frame of its own central scan (LoGG3D-Net's and Overlap-
+          Transformer's KITTI protocol): a raw scan as the LiDAR delivers it is a query.
+  world   each submap in the world's axes, origin at its central scan: the model sees the
+          true heading; a query must come with its pose (index query --pose / --poses).
 pose conventions (every pose becomes the LiDAR's pose in a world frame with z up; the first
 scan is then moved to the origin, axes kept; CSV northing = y, easting = x of that frame):
   kitti   poses.txt: 12 values a line, KITTI camera poses (camera 0 frame: x right, y down,
-          z forward), one per scan in file order. They are not LiDAR poses: --calib is
+          z forward); row N is frame N, the number in the scan's name (so a folder with
+          gaps pairs right), as is line N of --times. They are not LiDAR poses: --calib is
           required, and inv(Tr) P Tr gives the LiDAR pose in the first LiDAR's axes.
-  pcd/ply --poses: 12 values a line (3 x 4) or 16 (4 x 4), row-major, one per scan in name
-          order; or TUM (t x y z qx qy qz qw, t in seconds, quaternion x y z w), matched by
-          time when the scan names are timestamps (or --times), else one per scan in order.
-          These are LiDAR poses in a z-up world (--extrinsic if they pose another frame).
+  pcd/ply --poses: 12 values a line (3 x 4) or 16 (4 x 4), row-major, or 4 lines of 4 per
+          pose, one per scan in name order; or TUM (t x y z qx qy qz qw, quaternion x y z w),
+          matched by time when the scan names are timestamps (or --times), else one per scan
+          in order. These are LiDAR poses in a z-up world, in metres (--extrinsic if they
+          pose another frame).
   rosbag  --odom-topic: nav_msgs/Odometry pose.pose (or PoseStamped / PoseWithCovariance-
           Stamped), the pose of child_frame_id in header.frame_id (z up, as REP 105); or
           --poses TUM on the bag's clock. Matched to each PointCloud2's header.stamp: inter-
@@ -105,7 +158,14 @@ scan is then moved to the origin, axes kept; CSV northing = y, easting = x of th
           required (0 0 0 0 0 0 1 when they coincide). Motion during a sweep is not corrected.
 scan order: files sort by the number at the end of their name (full2 before full10); names
 that are Unix times (1571647000.123456, 10/13/16/19-digit s/ms/us/ns, <sec>_<9-digit ns>) give
-the scan times; mixed or ambiguous names are refused. NaN and (0, 0, 0) points are dropped.
+the scan times; mixed or ambiguous names are refused. Times in files (TUM, --times) are
+decimal seconds or integers of s/ms/us/ns told apart the same way. NaN and (0, 0, 0) points
+are dropped; a scan with nothing left contributes nothing (a note names it).
+checks (--no-checks skips them): the poses are refused when their median speed between scans
+exceeds 100 m/s or consecutive poses lie farther apart than 4 times the scans' reach (not
+metres?), or when the scans, turned by their poses, show a ground tilted more than 20 degrees
+(quaternion order, a missing --extrinsic); a 3 x 3 part that is not a rotation (a column-major
+file) is refused always.
 """
 
 
@@ -192,6 +252,8 @@ def _cmd_prepare_sequence(args: argparse.Namespace) -> int:
         ground=args.ground,
         ground_cell=args.ground_cell,
         seed=args.seed,
+        frame=args.frame,
+        min_points=args.min_points,
     )
     result = prepare_sequence(
         args.format,
@@ -207,6 +269,7 @@ def _cmd_prepare_sequence(args: argparse.Namespace) -> int:
         odom_topic=args.odom_topic,
         extrinsic=args.extrinsic,
         pose_tolerance=args.pose_tolerance,
+        checks=not args.no_checks,
     )
     print(result)
     return 0

@@ -1,9 +1,11 @@
 """Readers for the user's own LiDAR: scan files (KITTI .bin, PCD through pypcd4, PLY), pose files
-(KITTI, 4 x 4, TUM), the order and times of scans from their file names, and matching scans to
-poses by timestamp.
+(KITTI, 4 x 4 on one line or on four, TUM), the order and times of scans from their file names,
+and matching scans to poses by timestamp.
 
 Times are integer nanoseconds throughout; they are parsed from text exactly (``Decimal``), since a
-float64 holds a 2020s Unix time only to about 0.2 us.
+float64 holds a 2020s Unix time only to about 0.2 us. A time is read the same way wherever it is
+written (a file name, a TUM line, times.txt): decimal seconds, or an integer of seconds, ms, us
+or ns told apart by its number of digits.
 """
 
 from __future__ import annotations
@@ -19,10 +21,26 @@ import numpy as np
 # --- scans -------------------------------------------------------------------------------------
 
 
-def keep_returns(points: np.ndarray) -> np.ndarray:
+class EmptyScanError(ValueError):
+    """A scan with no return at all: no points, or every point NaN, infinite or (0, 0, 0)."""
+
+
+def keep_returns(points: np.ndarray, where: str | os.PathLike = "scan") -> np.ndarray:
     """Drop the points that are not returns: non-finite ones and (0, 0, 0), which organised
-    clouds (Ouster, many PointCloud2 drivers) use for a beam that saw nothing."""
-    return points[np.isfinite(points).all(1) & (points != 0).any(1)]
+    clouds (Ouster, many PointCloud2 drivers) use for a beam that saw nothing. A scan with no
+    return left raises ``EmptyScanError`` naming ``where`` and what its points were."""
+    keep = np.isfinite(points).all(1) & (points != 0).any(1)
+    if not keep.any():
+        if len(points) == 0:
+            raise EmptyScanError(f"{where}: the cloud has no points")
+        finite = int(np.isfinite(points).all(1).sum())
+        raise EmptyScanError(
+            f"{where}: all {len(points)} points are NaN or infinite"
+            if finite == 0
+            else f"{where}: no returns: {len(points) - finite} of {len(points)} points are NaN "
+            f"or infinite and the other {finite} are (0, 0, 0)"
+        )
+    return points[keep]
 
 
 def read_kitti_scan(path: str | os.PathLike) -> np.ndarray:
@@ -30,7 +48,8 @@ def read_kitti_scan(path: str | os.PathLike) -> np.ndarray:
     data = Path(path).read_bytes()
     if len(data) % 16:
         raise ValueError(f"{path}: {len(data)} bytes is not a whole number of float32 x4 points")
-    return keep_returns(np.frombuffer(data, dtype="<f4").reshape(-1, 4)[:, :3].astype(np.float64))
+    xyz = np.frombuffer(data, dtype="<f4").reshape(-1, 4)[:, :3].astype(np.float64)
+    return keep_returns(xyz, path)
 
 
 def read_pcd(path: str | os.PathLike) -> np.ndarray:
@@ -44,7 +63,8 @@ def read_pcd(path: str | os.PathLike) -> np.ndarray:
     missing = [a for a in "xyz" if a not in cloud.fields]
     if missing:
         raise ValueError(f"{path}: PCD fields {list(cloud.fields)} lack {', '.join(missing)}")
-    return keep_returns(np.asarray(cloud.numpy(("x", "y", "z")), dtype=np.float64).reshape(-1, 3))
+    xyz = np.asarray(cloud.numpy(("x", "y", "z")), dtype=np.float64).reshape(-1, 3)
+    return keep_returns(xyz, path)
 
 
 _PLY_TYPES = {
@@ -99,7 +119,7 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
     names = [p for p, _ in props]
     if fmt == "ascii":
         rows = np.loadtxt(raw[body:].decode().splitlines()[:n], ndmin=2)
-        return keep_returns(rows[:, [names.index(a) for a in "xyz"]].astype(np.float64))
+        return keep_returns(rows[:, [names.index(a) for a in "xyz"]].astype(np.float64), path)
     order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
     if order is None:
         raise ValueError(f"{path}: unknown PLY format {fmt!r}")
@@ -107,7 +127,7 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
     if len(raw) - body < n * dtype.itemsize:
         raise ValueError(f"{path}: truncated PLY: {n} vertices need {n * dtype.itemsize} bytes")
     rec = np.frombuffer(raw, dtype=dtype, count=n, offset=body)
-    return keep_returns(np.stack([rec[a] for a in "xyz"], 1).astype(np.float64))
+    return keep_returns(np.stack([rec[a] for a in "xyz"], 1).astype(np.float64), path)
 
 
 SCAN_READERS = {
@@ -124,15 +144,51 @@ _SEC_NSEC = re.compile(r"^(?P<prefix>.*?)(?P<sec>\d+)_(?P<nsec>\d{9})$")
 _NUMBER = re.compile(r"^(?P<prefix>.*?)(?P<int>\d+)(?:\.(?P<frac>\d+))?$")
 # Digits of a Unix time after 2001 in each unit: seconds, ms, us, ns.
 _EPOCH_DIGITS = {10: 10**9, 13: 10**6, 16: 10**3, 19: 1}
+_INT64_MAX = 2**63 - 1
+
+
+def _integer_time_ns(digits: str) -> int:
+    """An integer time by its number of digits: up to 10 seconds (a Unix time, or seconds from
+    the start), 13 ms, 16 us, 19 ns since 1970; other lengths are ambiguous and refused."""
+    if len(digits.lstrip("0")) <= 10:
+        return int(digits) * 10**9
+    if len(digits) in _EPOCH_DIGITS:
+        return int(digits) * _EPOCH_DIGITS[len(digits)]
+    raise ValueError(
+        f"{digits!r}: an integer time of {len(digits)} digits is neither seconds (up to 10 "
+        "digits) nor a Unix time in ms, us or ns (13, 16 or 19 digits)"
+    )
+
+
+def time_to_ns(text: str) -> int:
+    """A time written as text, as integer ns: decimal seconds ("1571647000.123456789", "0.5",
+    "1.5e-1") or an integer of s, ms, us or ns (``_integer_time_ns``); refused naming the text
+    when it is none of these, negative, or beyond int64 nanoseconds (about the year 2262)."""
+    t = text.strip()
+    if t.isdigit():
+        ns = _integer_time_ns(t)
+    else:
+        try:
+            ns = int(Decimal(t) * 10**9)
+        except (InvalidOperation, ValueError, OverflowError) as exc:
+            raise ValueError(f"{text!r} is not a time (seconds, or integer s/ms/us/ns)") from exc
+    if not 0 <= ns <= _INT64_MAX:
+        raise ValueError(
+            f"{text!r}: {'negative' if ns < 0 else 'beyond the year 2262 in nanoseconds'}; times "
+            "are seconds (decimal) or an integer of s, ms, us or ns since 1970"
+        )
+    return ns
 
 
 @dataclass(frozen=True)
 class ScanNames:
-    """Scan files in time order, and their times (ns) when the names are timestamps."""
+    """Scan files in time order; their times (ns) when the names are timestamps, else the index
+    each name carries (KITTI's frame numbers)."""
 
     files: list[Path]
     times_ns: np.ndarray | None
     kind: str  # "index" or "timestamp"
+    numbers: np.ndarray | None = None  # (N,) int64 indices of index names
 
 
 def _classify(stem: str) -> tuple[str, str, int]:
@@ -145,11 +201,11 @@ def _classify(stem: str) -> tuple[str, str, int]:
         raise KeyError("no number at the end of the name")
     digits = m["int"]
     if m["frac"] is not None:  # decimal seconds
-        return m["prefix"], "timestamp", int(Decimal(f"{digits}.{m['frac']}") * 10**9)
+        return m["prefix"], "timestamp", time_to_ns(f"{digits}.{m['frac']}")
     if len(digits) > 1 and digits[0] == "0" or len(digits) <= 9:
         return m["prefix"], "index", int(digits)  # a zero-padded or short number counts scans
     if len(digits) in _EPOCH_DIGITS:
-        return m["prefix"], "timestamp", int(digits) * _EPOCH_DIGITS[len(digits)]
+        return m["prefix"], "timestamp", _integer_time_ns(digits)
     raise KeyError(
         f"{len(digits)} digits is neither an index (up to 9 digits, or zero-padded) nor a Unix "
         "time in s, ms, us or ns (10, 13, 16 or 19 digits)"
@@ -186,21 +242,14 @@ def order_scans(files: list[Path], where: str | os.PathLike) -> ScanNames:
         if a[2] == b[2]:
             raise ValueError(f"{where}: {fa.name} and {fb.name} have the same number")
     kind = parsed[0][0][1]
-    times = (
-        np.array([v for (_, _, v), _ in parsed], dtype=np.int64) if kind == "timestamp" else None
-    )
-    return ScanNames([f for _, f in parsed], times, kind)
+    values = np.array([v for (_, _, v), _ in parsed], dtype=np.int64)
+    files = [f for _, f in parsed]
+    if kind == "timestamp":
+        return ScanNames(files, values, kind)
+    return ScanNames(files, None, kind, values)
 
 
 # --- poses -------------------------------------------------------------------------------------
-
-
-def seconds_to_ns(text: str) -> int:
-    """A time in seconds written as text ("1571647000.123456789", "1.5e-1") as integer ns."""
-    try:
-        return int(Decimal(text) * 10**9)
-    except InvalidOperation as exc:
-        raise ValueError(f"{text!r} is not a time in seconds") from exc
 
 
 def quaternion_poses(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
@@ -213,51 +262,103 @@ def quaternion_poses(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     return m
 
 
+def pose_from_values(values, where: str) -> np.ndarray:
+    """A (4, 4) pose from 7 numbers x y z qx qy qz qw (as --extrinsic and --pose take them);
+    refused naming ``where`` unless they are 7 finite numbers with a non-zero quaternion."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if v.shape != (7,) or not np.isfinite(v).all() or not np.linalg.norm(v[3:]) > 0:
+        raise ValueError(
+            f"{where}: expected 7 finite numbers x y z qx qy qz qw, got {list(values)}"
+        )
+    return quaternion_poses(v[None, :3], v[None, 3:])[0]
+
+
 @dataclass(frozen=True)
 class PoseFile:
-    """Poses read from a text file: (N, 4, 4), their times (ns) for TUM, and the layout."""
+    """Poses read from a text file: (N, 4, 4), their times (ns) for TUM, the layout, and for
+    TUM the quaternions as written (x, y, z, w), which the plausibility checks re-read."""
 
     mats: np.ndarray
     times_ns: np.ndarray | None
-    layout: str  # "kitti" (12 values), "matrix" (16) or "tum" (8)
+    layout: str  # "kitti" (12 values), "matrix" (16 on a line), "matrix4" (4 lines of 4), "tum"
+    quats: np.ndarray | None = None
+
+    def alternatives(self) -> dict[str, np.ndarray]:
+        """Other readings of the same file that a plausible mistake would call for (name ->
+        (N, 4, 4)): TUM quaternions written w x y z, read here as x y z w."""
+        if self.quats is None:
+            return {}
+        wxyz = self.quats[:, [1, 2, 3, 0]]
+        return {"quaternions read as w x y z": quaternion_poses(self.mats[:, :3, 3], wxyz)}
 
 
-_LAYOUTS = {12: "kitti", 16: "matrix", 8: "tum"}
+_LAYOUTS = {12: "kitti", 16: "matrix", 8: "tum", 4: "matrix4"}
+_ROTATION_TOLERANCE = 1e-3  # |R^T R - I|: KITTI's poses are orthonormal to about 1e-6
+
+
+def _pose_lines(path: Path):
+    """(line number, tokens) of the data lines; ``#`` comments and blank lines skipped."""
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip() and not line.lstrip().startswith("#"):
+            yield lineno, line.replace(",", " ").split()
+
+
+def _check_rotation(path: Path, lineno: int, r: np.ndarray) -> None:
+    err = float(np.abs(r.T @ r - np.eye(3)).max())
+    if err > _ROTATION_TOLERANCE or np.linalg.det(r) < 0:
+        raise ValueError(
+            f"{path}: line {lineno}: the pose's 3 x 3 part is not a rotation (|R^T R - I| = "
+            f"{err:.3g}, det {np.linalg.det(r):.3g}); matrices are read row by row: a file "
+            "written column by column (column-major) has to be transposed"
+        )
 
 
 def read_poses(path: str | os.PathLike) -> PoseFile:
-    """A poses file, one pose per line: 12 values (KITTI 3 x 4, row-major), 16 (4 x 4) or 8 (TUM:
-    time x y z qx qy qz qw); every line the same layout; ``#`` comments and blank lines skipped."""
+    """A poses file: one pose per line of 12 values (KITTI 3 x 4, row-major), 16 (4 x 4) or 8
+    (TUM: time x y z qx qy qz qw, the time as ``time_to_ns`` reads it), or one 4 x 4 matrix per
+    four lines of 4 values; every pose the same layout; ``#`` comments and blank lines skipped.
+    Matrices whose 3 x 3 part is not a rotation (a column-major file read row by row) are
+    refused naming the line."""
     path = Path(path)
-    rows, times, layout = [], [], None
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        tokens = line.replace(",", " ").split()
+    lines = list(_pose_lines(path))
+    if not lines:
+        raise ValueError(f"{path}: no poses")
+    rows, times, layout, starts = [], [], None, []
+    for lineno, tokens in lines:
         this = _LAYOUTS.get(len(tokens))
         if this is None:
-            raise ValueError(f"{path}: line {lineno}: {len(tokens)} values (expected 12, 16 or 8)")
+            raise ValueError(
+                f"{path}: line {lineno}: {len(tokens)} values (expected 12, 16, 8 or 4)"
+            )
         if layout is not None and this != layout:
             raise ValueError(f"{path}: line {lineno}: {len(tokens)} values, earlier lines {layout}")
         layout = this
         try:
-            v = np.array([float(x) for x in tokens])
             if this == "tum":
-                times.append(seconds_to_ns(tokens[0]))
+                times.append(time_to_ns(tokens[0]))
+            v = np.array([float(x) for x in tokens])
         except ValueError as exc:
             raise ValueError(f"{path}: line {lineno}: {exc}") from exc
         if not np.isfinite(v).all():
             raise ValueError(f"{path}: line {lineno}: non-finite pose")
         if this == "tum" and not np.linalg.norm(v[4:]) > 0:
             raise ValueError(f"{path}: line {lineno}: zero quaternion")
-        if this == "matrix" and not np.allclose(v[12:], [0, 0, 0, 1]):
-            raise ValueError(f"{path}: line {lineno}: last row of a 4 x 4 pose is not 0 0 0 1")
         rows.append(v)
-    if not rows:
-        raise ValueError(f"{path}: no poses")
+        starts.append(lineno)
     v = np.stack(rows)
     if layout == "tum":
-        return PoseFile(quaternion_poses(v[:, 1:4], v[:, 4:]), np.array(times, np.int64), layout)
+        mats = quaternion_poses(v[:, 1:4], v[:, 4:])
+        return PoseFile(mats, np.array(times, np.int64), layout, v[:, 4:].copy())
+    if layout == "matrix4":
+        if len(v) % 4:
+            raise ValueError(
+                f"{path}: {len(v)} lines of 4 values: 4 x 4 poses take four lines each"
+            )
+        v, starts = v.reshape(-1, 16), starts[::4]
+    for lineno, row in zip(starts, v, strict=True):
+        if layout != "kitti" and not np.allclose(row[12:], [0, 0, 0, 1]):
+            raise ValueError(f"{path}: line {lineno}: last row of a 4 x 4 pose is not 0 0 0 1")
+        _check_rotation(path, lineno, row[:12].reshape(3, 4)[:, :3])
     mats = np.tile(np.eye(4), (len(v), 1, 1))
     mats[:, :3] = v[:, :12].reshape(-1, 3, 4)
     return PoseFile(mats, None, layout)
@@ -277,15 +378,14 @@ def read_kitti_calib(path: str | os.PathLike) -> np.ndarray:
 
 
 def read_times(path: str | os.PathLike) -> np.ndarray:
-    """One time in seconds per line (KITTI times.txt) as integer ns."""
+    """One time a line (KITTI times.txt: seconds; any form ``time_to_ns`` reads) as integer ns."""
     path = Path(path)
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if line.strip() and not line.lstrip().startswith("#"):
-            try:
-                out.append(seconds_to_ns(line.split()[0]))
-            except ValueError as exc:
-                raise ValueError(f"{path}: line {lineno}: {exc}") from exc
+    for lineno, tokens in _pose_lines(path):
+        try:
+            out.append(time_to_ns(tokens[0]))
+        except ValueError as exc:
+            raise ValueError(f"{path}: line {lineno}: {exc}") from exc
     return np.array(out, dtype=np.int64)
 
 

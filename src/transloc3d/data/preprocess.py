@@ -3,8 +3,10 @@ points in metres (a sensor-frame scan, or an accumulated window) into a benchmar
 a query is prepared exactly as the database it is compared with.
 
 Steps: crop to a +-``crop`` m horizontal box around the centre, drop non-finite points, remove
-the ground, resample to exactly ``points`` points (``fit_exact``), then zero mean and scaled into
-[-1, 1] (``normalise``).
+the ground, refuse what has fewer than ``min_points`` left, resample to exactly ``points`` points
+(``fit_exact``), then zero mean and scaled into [-1, 1] (``normalise``). The points are taken in
+the submap's frame (``frame``, see ``transloc3d.data.frames``): ``scan_to_frame`` brings a raw
+scan there first.
 """
 
 from __future__ import annotations
@@ -16,9 +18,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from transloc3d.data.frames import FRAMES, LEGACY_FRAME, SENSOR
+
 
 class EmptySubmapError(ValueError):
     """Nothing is left of a submap after cropping and ground removal."""
+
+
+class SparseSubmapError(EmptySubmapError):
+    """Fewer than ``min_points`` are left after cropping and ground removal: resampled to 4096,
+    the submap would be a few points repeated, and any match it returned would mean nothing."""
 
 
 @dataclass(frozen=True)
@@ -30,6 +39,9 @@ class SubmapPreprocess:
     ground_cell: float = 2.0  # metres; the grid on which the local ground is estimated
     points: int = 4096  # points per submap
     seed: int = 0  # seeds the resampling when no generator is given
+    frame: str = SENSOR  # the frame convention of the submaps (transloc3d.data.frames)
+    #: Fewer points left than this: refused, not padded (default: an eighth of ``points``).
+    min_points: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("crop", "ground", "ground_cell"):
@@ -44,13 +56,25 @@ class SubmapPreprocess:
             )
         if self.ground < 0:
             raise ValueError(f"SubmapPreprocess.ground: {self.ground} is negative")
-        for name in ("points", "seed"):
+        if self.min_points is None:
+            object.__setattr__(self, "min_points", max(1, self.points // 8))
+        for name in ("points", "seed", "min_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral):
                 raise ValueError(f"SubmapPreprocess.{name}: {v!r} is not an integer")
             object.__setattr__(self, name, int(v))
         if self.points < 1:
             raise ValueError(f"SubmapPreprocess.points: {self.points} is not positive")
+        if not 1 <= self.min_points <= self.points:
+            raise ValueError(
+                f"SubmapPreprocess.min_points: {self.min_points} is not between 1 and points "
+                f"({self.points})"
+            )
+        if self.frame not in FRAMES:
+            raise ValueError(
+                f"SubmapPreprocess.frame: {self.frame!r} is not a frame convention "
+                f"({', '.join(FRAMES)})"
+            )
 
     def to_dict(self) -> dict:
         """The parameters as a JSON-ready dict (``from_dict`` reads it back)."""
@@ -58,7 +82,9 @@ class SubmapPreprocess:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> SubmapPreprocess:
-        """Parameters from a dict such as ``to_dict`` writes; unknown keys are refused."""
+        """Parameters from a dict such as ``to_dict`` writes; unknown keys are refused. A dict
+        without ``frame`` was written before the convention was recorded, when every submap was
+        made in the world's axes: it reads as ``LEGACY_FRAME``."""
         if not isinstance(d, Mapping):
             raise ValueError(f"SubmapPreprocess: expected a mapping, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
@@ -68,7 +94,7 @@ class SubmapPreprocess:
                 f"SubmapPreprocess: unknown keys {', '.join(unknown)} "
                 f"(known: {', '.join(sorted(known))})"
             )
-        return cls(**d)
+        return cls(**{"frame": LEGACY_FRAME, **d})
 
 
 def remove_ground(points: np.ndarray, threshold: float, cell: float) -> np.ndarray:
@@ -96,7 +122,7 @@ def clean_points(points: np.ndarray, cfg: SubmapPreprocess, centre=None) -> np.n
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points: expected an (n, 3) array, got shape {pts.shape}")
     if len(pts) == 0:
-        raise ValueError("points: the cloud is empty")
+        raise EmptySubmapError("points: the cloud is empty (0 points)")
     if not np.issubdtype(pts.dtype, np.number):
         raise ValueError(f"points: expected numbers, got dtype {pts.dtype}")
     pts = pts.astype(np.float64, copy=False)
@@ -120,6 +146,12 @@ def preprocess_with_count(
         raise EmptySubmapError(
             f"no points left within +-{cfg.crop:g} m of the centre after removing non-finite "
             f"points and the ground ({len(points)} points given)"
+        )
+    if len(kept) < cfg.min_points:
+        raise SparseSubmapError(
+            f"only {len(kept)} points left within +-{cfg.crop:g} m of the centre after "
+            f"removing non-finite points and the ground ({len(points)} given; at least "
+            f"min_points = {cfg.min_points} needed for a submap of {cfg.points})"
         )
     rng = np.random.default_rng(cfg.seed) if rng is None else rng
     cloud, _ = fit_exact(kept, cfg.points, rng)

@@ -28,7 +28,8 @@ _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8
 
 def pointcloud2_xyz(msg, where: str) -> np.ndarray:
     """x, y, z of a PointCloud2 message as (n, 3) float64, read at their fields' offsets and types
-    (any point_step, row padding, either byte order); NaN and (0, 0, 0) no-return points dropped."""
+    (any point_step, row padding, either byte order); NaN and (0, 0, 0) no-return points dropped
+    (``EmptyScanError`` naming ``where`` when nothing is left)."""
     fields = {f.name: f for f in msg.fields}
     missing = [a for a in "xyz" if a not in fields]
     if missing:
@@ -48,7 +49,7 @@ def pointcloud2_xyz(msg, where: str) -> np.ndarray:
         formats.append(order + code)
     n = width * height
     if n == 0:
-        return np.zeros((0, 3))
+        return keep_returns(np.zeros((0, 3)), where)  # raises EmptyScanError, naming the scan
     if row_step < width * step:
         raise ValueError(f"{where}: row_step {row_step} < width {width} x point_step {step}")
     data = np.frombuffer(msg.data, dtype=np.uint8)
@@ -67,7 +68,7 @@ def pointcloud2_xyz(msg, where: str) -> np.ndarray:
         }
     )
     rec = np.ascontiguousarray(data[: n * step]).view(dtype)
-    return keep_returns(np.stack([rec[a] for a in "xyz"], 1).astype(np.float64))
+    return keep_returns(np.stack([rec[a] for a in "xyz"], 1).astype(np.float64), where)
 
 
 def _stamp_ns(msg) -> int:

@@ -1,10 +1,15 @@
 """The user's own LiDAR: KITTI odometry, PCD/PLY scans with a poses file, and ROS 1 / ROS 2 bags,
 cut into submaps in the benchmark format so that databases can be built and evaluated on them.
 
-Frames: every pose becomes the pose of the LiDAR in a world frame with z up; the world is then
+Poses: every pose becomes the pose of the LiDAR in a world frame with z up; the world is then
 shifted so that the first scan sits at the origin. Submap positions are that frame's (y, x) as
 (northing, easting), in metres. KITTI's poses are camera poses (x right, y down, z forward), so
 they need the calibration: ``inv(Tr) @ P @ Tr`` is the LiDAR's pose in the first LiDAR's axes.
+
+Submap frames: a submap's points are expressed in the frame convention of its dataset
+(``SequenceConfig.frame``, see ``transloc3d.data.frames``): by default the frame of its central
+scan, as a raw query scan is, or the world's axes. Either way the origin is the central scan,
+and a submap made of one scan is exactly what the recogniser makes of that scan as a query.
 """
 
 from __future__ import annotations
@@ -27,9 +32,10 @@ from transloc3d.data.benchmark import (
 )
 from transloc3d.data.formats import (
     SCAN_READERS,
+    EmptyScanError,
     order_scans,
+    pose_from_values,
     poses_at,
-    quaternion_poses,
     read_kitti_calib,
     read_kitti_scan,
     read_pcd,
@@ -37,8 +43,17 @@ from transloc3d.data.formats import (
     read_poses,
     read_times,
 )
+from transloc3d.data.frames import (
+    SENSOR,
+    check_frame,
+    describe_frame,
+    relative_transform,
+    scan_to_frame,
+)
+from transloc3d.data.plausibility import check_motion, check_scans, check_speed, sample_scans
 from transloc3d.data.preprocess import (
     EmptySubmapError,
+    SparseSubmapError,
     SubmapPreprocess,
     preprocess_with_count,
     remove_ground,
@@ -70,28 +85,45 @@ FORMATS = ("kitti", "pcd", "ply", "rosbag")
 SYNTHETIC_RATE_HZ = 10  # scan times when nothing gives them (KITTI without times.txt)
 
 
+WINDOW_SPACING = 10.0  # metres between window centres unless given
+
+
 @dataclass(frozen=True)
 class SequenceConfig:
-    """How a sequence is cut into submaps (window, spacing) and how each is preprocessed."""
+    """How a sequence is cut into submaps (window, spacing), the frame of their points and how
+    each is preprocessed. ``spacing`` defaults to 10 m between windows, and to 0 (every scan) for
+    ``single_scan``."""
 
     window: float = 20.0  # metres of trajectory accumulated per submap
-    spacing: float = 10.0  # metres between submap centres
+    spacing: float | None = None  # metres between submap centres (see the class docstring)
     single_scan: bool = False  # one scan per submap (every `spacing` metres) instead of windows
     crop: float = 25.0  # half-size of the horizontal box around the submap centre
     ground: float = 0.3  # metres above the local ground estimate that count as ground
     ground_cell: float = 2.0
     seed: int = 0
+    frame: str = SENSOR  # the submaps' frame convention (transloc3d.data.frames)
+    min_points: int | None = None  # fewer points left: skipped, not padded (default 512)
 
     def __post_init__(self) -> None:
-        if not (self.window > 0 and self.spacing > 0):
+        if self.spacing is None:
+            object.__setattr__(self, "spacing", 0.0 if self.single_scan else WINDOW_SPACING)
+        if not self.window > 0:
+            raise ValueError(f"window ({self.window}) must be a positive number of metres")
+        if self.single_scan and not self.spacing >= 0:
+            raise ValueError(f"spacing ({self.spacing}) must be >= 0 metres (0: every scan)")
+        if not self.single_scan and not self.spacing > 0:
             raise ValueError(
-                f"window ({self.window}) and spacing ({self.spacing}) must be positive metres"
+                f"spacing ({self.spacing}) between windows must be positive metres (0, every "
+                "scan, is for --single-scan)"
             )
-        self.preprocess()  # validates crop, ground, ground_cell and seed
+        check_frame(self.frame, "frame")
+        self.preprocess()  # validates crop, ground, ground_cell, seed and min_points
 
     def preprocess(self) -> SubmapPreprocess:
         """The per-submap parameters, as the recogniser applies them to a query."""
-        return SubmapPreprocess(self.crop, self.ground, self.ground_cell, POINTS, self.seed)
+        return SubmapPreprocess(
+            self.crop, self.ground, self.ground_cell, POINTS, self.seed, self.frame, self.min_points
+        )
 
     def to_dict(self) -> dict:
         """What sequence.json records: the cutting and the preprocessing."""
@@ -109,7 +141,8 @@ class SequenceConfig:
 @dataclass
 class LoadedSequence:
     """Scans in time order with their LiDAR poses in the dataset frame (z up, first scan at the
-    origin), unique integer timestamps in microseconds, and a reader of scan i (sensor frame)."""
+    origin), unique integer timestamps in microseconds, and a reader of scan i (sensor frame;
+    ``EmptyScanError`` for a scan without returns)."""
 
     labels: list[str]
     mats: np.ndarray  # (N, 4, 4)
@@ -118,15 +151,10 @@ class LoadedSequence:
     info: dict = field(default_factory=dict)  # provenance, recorded in sequence.json
     notes: list[str] = field(default_factory=list)  # what the user should know (dropped scans)
     close: Callable[[], None] = lambda: None
-
-
-def _extrinsic_matrix(extrinsic) -> np.ndarray:
-    v = np.asarray(extrinsic, dtype=np.float64).ravel()
-    if v.shape != (7,) or not np.isfinite(v).all() or not np.linalg.norm(v[3:]) > 0:
-        raise ValueError(
-            f"--extrinsic: expected 7 finite numbers x y z qx qy qz qw, got {list(extrinsic)}"
-        )
-    return quaternion_poses(v[None, :3], v[None, 3:])[0]
+    times_assumed: bool = False  # no times were given: 10 Hz was assumed
+    #: Other readings of the same pose file (name -> (N, 4, 4)), which the plausibility checks
+    #: try when the poses look wrong, to say what would fix them.
+    alternatives: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def _match_by_time(pose_ns, pose_mats, scan_ns, tol_s: float, where: str, labels: list[str]):
@@ -189,6 +217,23 @@ def _check_ground_frame(mats: np.ndarray, where: str) -> None:
         )
 
 
+def _kitti_frames(numbers, count: int, what: Path, files: list[Path], kind: str) -> np.ndarray:
+    """The rows of a KITTI per-frame file (poses.txt, times.txt) of each scan: row N is frame N,
+    the number in the scan's name, so that a folder with gaps (every 5th scan) pairs right."""
+    if kind != "index":
+        raise ValueError(
+            f"{files[0].parent}: KITTI scans are named by frame number (000000.bin); these names "
+            f"are timestamps (e.g. {files[0].name})"
+        )
+    beyond = np.flatnonzero(numbers >= count)
+    if len(beyond):
+        raise ValueError(
+            f"{what}: {count} rows, but scan {files[beyond[0]].name} is frame "
+            f"{numbers[beyond[0]]} (KITTI pairs frame N with row N)"
+        )
+    return numbers
+
+
 def _file_sequence(fmt, scans: Path, poses, calib, times, extrinsic, tol_s):
     ext, reader = SCAN_READERS[fmt]
     if not scans.is_dir():
@@ -199,15 +244,12 @@ def _file_sequence(fmt, scans: Path, poses, calib, times, extrinsic, tol_s):
     names = order_scans(files, scans)
     files = names.files
     labels = [f.name for f in files]
-    scan_ns = names.times_ns
-    if times is not None:
-        scan_ns = read_times(times)
-        if len(scan_ns) != len(files):
-            raise ValueError(f"{times}: {len(scan_ns)} times for {len(files)} scans in {scans}")
     if poses is None:
         raise ValueError(f"--format {fmt} needs --poses")
     pf = read_poses(poses)
     info = {"scan_names": names.kind, "pose_layout": pf.layout}
+    scan_ns = names.times_ns
+    frames = None  # KITTI: the row of poses.txt and times.txt of each scan
     if fmt == "kitti":
         if pf.layout != "kitti":
             raise ValueError(f"{poses}: --format kitti expects KITTI poses.txt (12 values a line)")
@@ -219,16 +261,30 @@ def _file_sequence(fmt, scans: Path, poses, calib, times, extrinsic, tol_s):
             )
         if extrinsic is not None:
             raise ValueError("--extrinsic does not apply to --format kitti (--calib gives it)")
+        frames = _kitti_frames(names.numbers, len(pf.mats), Path(poses), files, names.kind)
         tr = read_kitti_calib(calib)
-        mats = np.linalg.inv(tr) @ pf.mats @ tr
+        mats = np.linalg.inv(tr) @ pf.mats[frames] @ tr
     else:
         if calib is not None:
             raise ValueError(f"--calib is for --format kitti; for {fmt} use --extrinsic")
         mats = pf.mats
+    if times is not None:
+        scan_ns = read_times(times)
+        if frames is not None:
+            scan_ns = scan_ns[_kitti_frames(frames, len(scan_ns), Path(times), files, "index")]
+        elif len(scan_ns) != len(files):
+            raise ValueError(f"{times}: {len(scan_ns)} times for {len(files)} scans in {scans}")
+    alternatives = pf.alternatives()
     keep = np.arange(len(files))
     notes: list[str] = []
-    if pf.times_ns is not None and scan_ns is not None:
+    if frames is not None:
+        info["pairing"] = "frame number"
+    elif pf.times_ns is not None and scan_ns is not None:
         keep, mats, notes = _match_by_time(pf.times_ns, mats, scan_ns, tol_s, str(poses), labels)
+        alternatives = {
+            k: poses_at(pf.times_ns, v, scan_ns[keep], int(round(tol_s * 1e9))).mats
+            for k, v in alternatives.items()
+        }
         info["pairing"] = "timestamp"
     elif len(pf.mats) != len(files):
         how = "" if pf.times_ns is None else " (name the scans by timestamp to match by time)"
@@ -237,13 +293,12 @@ def _file_sequence(fmt, scans: Path, poses, calib, times, extrinsic, tol_s):
         info["pairing"] = "order"
     if scan_ns is None:
         scan_ns = pf.times_ns
-    if scan_ns is None:
+    assumed = scan_ns is None
+    if assumed:
         scan_ns = np.arange(len(files), dtype=np.int64) * (10**9 // SYNTHETIC_RATE_HZ)
         notes.append(
             f"no scan times (names are indices, no --times): {SYNTHETIC_RATE_HZ} Hz assumed"
         )
-    if extrinsic is not None:
-        mats = mats @ _extrinsic_matrix(extrinsic)
     files = [files[i] for i in keep]
     return LoadedSequence(
         [labels[i] for i in keep],
@@ -252,6 +307,8 @@ def _file_sequence(fmt, scans: Path, poses, calib, times, extrinsic, tol_s):
         lambda i: reader(files[i]),
         info,
         notes,
+        times_assumed=assumed,
+        alternatives=alternatives,
     )
 
 
@@ -265,6 +322,7 @@ def _bag_sequence(bag: Path, poses, times, topic, odom_topic, extrinsic, tol_s):
     if times is not None:
         raise ValueError("--times does not apply to --format rosbag (the scans' stamps are used)")
     info: dict = {"topic": topic}
+    alternatives = {}
     if odom_topic is not None:
         pose_ns, pose_mats, frame, child = read_bag_poses(bag, odom_topic)
         info.update(odom_topic=odom_topic, odom_frame=frame, odom_child_frame=child)
@@ -275,6 +333,7 @@ def _bag_sequence(bag: Path, poses, times, topic, odom_topic, extrinsic, tol_s):
             raise ValueError(f"{poses}: poses for a bag need times: use TUM (t x y z qx qy qz qw)")
         pose_ns, pose_mats, child, where = pf.times_ns, pf.mats, "", str(poses)
         info["pose_layout"] = pf.layout
+        alternatives = pf.alternatives()
     scans = BagScans.open(bag, topic)
     try:
         info["frame_id"] = scans.frame_id
@@ -289,8 +348,10 @@ def _bag_sequence(bag: Path, poses, times, topic, odom_topic, extrinsic, tol_s):
     except BaseException:
         scans.close()
         raise
-    if extrinsic is not None:
-        mats = mats @ _extrinsic_matrix(extrinsic)
+    tol_ns = int(round(tol_s * 1e9))
+    alternatives = {
+        k: poses_at(pose_ns, v, scans.times_ns[keep], tol_ns).mats for k, v in alternatives.items()
+    }
     info["pairing"] = "timestamp"
     return LoadedSequence(
         [labels[i] for i in keep],
@@ -300,6 +361,7 @@ def _bag_sequence(bag: Path, poses, times, topic, odom_topic, extrinsic, tol_s):
         info,
         notes,
         scans.close,
+        alternatives=alternatives,
     )
 
 
@@ -314,13 +376,17 @@ def load_sequence(
     odom_topic: str | None = None,
     extrinsic=None,
     pose_tolerance: float = 0.1,
+    checks: bool = True,
 ) -> LoadedSequence:
     """Scans, their LiDAR poses and timestamps; ``close()`` it when done (bags stay open).
 
-    Scans of a folder are ordered by the number in their names; when both the scans (names or
+    Scans of a folder are ordered by the number in their names; KITTI scans take the row of
+    their frame number in poses.txt and times.txt; otherwise, when both the scans (names or
     ``times``) and the poses (TUM) have times they are matched by time, else one pose per scan in
     order. ``extrinsic`` (x y z qx qy qz qw): the LiDAR's pose in the posed frame (odometry's
-    child frame), applied to every pose; KITTI uses ``calib`` instead."""
+    child frame), applied to every pose; KITTI uses ``calib`` instead. ``checks``: refuse poses
+    that are evidently not metres in a z-up world (``transloc3d.data.plausibility``; reads a
+    dozen scans), and note what merely looks odd."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown sequence format {fmt!r} ({', '.join(FORMATS)})")
     scans = Path(scans)
@@ -336,6 +402,9 @@ def load_sequence(
             seq.info["calib"] = str(calib)
         if extrinsic is not None:
             seq.info["extrinsic"] = [float(x) for x in extrinsic]
+            ext_m = pose_from_values(extrinsic, "--extrinsic")  # the LiDAR in the posed frame
+            seq.mats = seq.mats @ ext_m
+            seq.alternatives = {k: v @ ext_m for k, v in seq.alternatives.items()}
         if (seq.stamps_us < 0).any():
             raise ValueError(f"{scans}: negative scan times")
         us = (seq.stamps_us + 500) // 1000  # ns -> us
@@ -349,11 +418,24 @@ def load_sequence(
         seq.stamps_us = us
         seq.mats = seq.mats.copy()
         seq.mats[:, :3, 3] -= seq.mats[0, :3, 3]  # the first scan at the origin, axes kept
-        _check_ground_frame(seq.mats, str(poses if poses is not None else scans))
+        where = str(poses if poses is not None else scans)
+        _check_ground_frame(seq.mats, where)
+        if checks:
+            _check_plausible(seq, where)
     except BaseException:
         seq.close()
         raise
     return seq
+
+
+def _check_plausible(seq: LoadedSequence, where: str) -> None:
+    """The plausibility checks of ``transloc3d.data.plausibility``; notes go to ``seq.notes``."""
+    xyz = seq.mats[:, :3, 3]
+    if not seq.times_assumed:
+        check_speed(xyz, seq.stamps_us / 1e6, where)
+    seq.notes += check_motion(xyz, where)
+    sample = sample_scans(seq.read, seq.mats, seq.alternatives)
+    seq.notes += check_scans(sample, xyz, where)
 
 
 # --- submaps -----------------------------------------------------------------------------------
@@ -389,20 +471,42 @@ def sequence_windows(mats: np.ndarray, cfg: SequenceConfig) -> list[tuple[int, l
     return out
 
 
-def window_points(seq: LoadedSequence, scans: list[int], cache: dict) -> np.ndarray:
-    """The scans of one submap in the dataset frame, before preprocessing."""
+def window_points(
+    seq: LoadedSequence,
+    centre: int,
+    scans: list[int],
+    frame: str,
+    cache: dict,
+    no_returns: list[str] | None = None,
+) -> np.ndarray:
+    """The scans of the submap centred on scan ``centre``, in its submap frame (``frame``: see
+    ``transloc3d.data.frames``), before preprocessing. The central scan goes through
+    ``scan_to_frame``, as a query does. ``cache`` keeps each scan's points as read (None for a
+    scan without returns, which contributes nothing and whose error goes to ``no_returns``)."""
     parts = []
     for s in scans:
         if s not in cache:
-            p = seq.read(s)
-            cache[s] = p @ seq.mats[s][:3, :3].T + seq.mats[s][:3, 3]
-        parts.append(cache[s])
-    return np.concatenate(parts)
+            try:
+                cache[s] = seq.read(s)
+            except EmptyScanError as exc:
+                cache[s] = None
+                if no_returns is not None:
+                    no_returns.append(str(exc))
+        p = cache[s]
+        if p is None:
+            continue
+        if s == centre:
+            parts.append(scan_to_frame(p, frame, seq.mats[s], seq.labels[s]))
+        else:
+            a, b = relative_transform(seq.mats, centre, s, frame)
+            parts.append(p @ a.T + b)
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 
 @dataclass
 class SequenceResult:
-    """What prepare_sequence wrote: the run folder, submaps, scans read and padded submaps."""
+    """What prepare_sequence wrote: the run folder, submaps, scans read, padded submaps, and
+    the submaps skipped for being empty or too sparse after cropping and ground removal."""
 
     path: Path
     submaps: int
@@ -410,17 +514,19 @@ class SequenceResult:
     padded: int
     empty: int = 0
     notes: list[str] = field(default_factory=list)
+    frame: str = SENSOR
+    sparse: int = 0
 
     def __str__(self) -> str:
+        skipped = []
+        if self.empty:
+            skipped.append(f"{self.empty} empty after cropping and ground removal, skipped")
+        if self.sparse:
+            skipped.append(f"{self.sparse} with too few points left, skipped")
         lines = [
             f"wrote {self.submaps} submaps from {self.scans} scans to {self.path} "
-            f"({self.padded} padded to {POINTS} by resampling"
-            + (
-                f", {self.empty} empty after cropping and ground removal, skipped"
-                if self.empty
-                else ""
-            )
-            + ")"
+            f"({', '.join([f'{self.padded} padded to {POINTS} by resampling', *skipped])})",
+            f"frame: {describe_frame(self.frame)}",
         ]
         return "\n".join(lines + [f"note: {n}" for n in self.notes])
 
@@ -460,14 +566,26 @@ def _check_dataset(out: Path, dataset: str, cfg: SequenceConfig, layout: Dataset
     if not (ds / SEQUENCE_FILE).is_file():
         return {"format": "transloc3d.sequence", "version": 1, "config": cfg.to_dict(), "runs": {}}
     doc = read_sequence_info(ds)
-    if doc["config"] != cfg.to_dict():
-        old, new = doc["config"], cfg.to_dict()
+    # Read through SubmapPreprocess, so that a file written before a parameter was recorded
+    # compares with the value it was made with (its frame: LEGACY_FRAME).
+    old = {**doc["config"]}
+    old["preprocess"] = SubmapPreprocess.from_dict(old.get("preprocess", {})).to_dict()
+    if old != cfg.to_dict():
+        new = cfg.to_dict()
         diff = {k: (old.get(k), new[k]) for k in new if old.get(k) != new[k]}
         raise ValueError(
             f"{ds / SEQUENCE_FILE}: its runs were prepared with other settings {diff} "
             "(existing, this run): every run of a dataset must be prepared alike"
         )
     return doc
+
+
+def _listed(what: str, items: list[str]) -> list[str]:
+    """One note of the first three ``items`` and how many more, or none."""
+    if not items:
+        return []
+    more = f" and {len(items) - 3} more" if len(items) > 3 else ""
+    return [f"{len(items)} {what}: {'; '.join(items[:3])}{more}"]
 
 
 def prepare_sequence(
@@ -502,17 +620,23 @@ def prepare_sequence(
             raise ValueError(
                 f"{poses or scans}: the trajectory is shorter than one {cfg.window:g} m window"
             )
-        rng = np.random.default_rng(pre.seed)
-        cache: dict[int, np.ndarray] = {}
+        cache: dict[int, np.ndarray | None] = {}
         padded = empty = 0
+        sparse: list[str] = []
+        no_returns: list[str] = []
         with atomic_dir(out / dataset / run) as tmp:
             names, positions = [], []
             for centre, idx in windows:
-                pts = window_points(seq, idx, cache)
+                pts = window_points(seq, centre, idx, pre.frame, cache, no_returns)
                 for s in [s for s in cache if s < idx[0]]:
                     del cache[s]  # windows move forward: earlier scans are not needed again
                 try:
-                    cloud, kept = preprocess_with_count(pts, pre, seq.mats[centre][:2, 3], rng)
+                    # A generator of its own per submap (seeded as a query's is): a submap of
+                    # one scan is then exactly what the recogniser makes of that scan.
+                    cloud, kept = preprocess_with_count(pts, pre)
+                except SparseSubmapError as exc:
+                    sparse.append(f"{seq.labels[centre]}: {exc}")
+                    continue
                 except EmptySubmapError:
                     empty += 1
                     continue
@@ -524,11 +648,15 @@ def prepare_sequence(
             if not names:
                 raise ValueError(
                     f"{scans}: every submap is empty after cropping to +-{cfg.crop:g} m and "
-                    "removing the ground"
+                    f"removing the ground, or has fewer than {pre.min_points} points left"
+                    + (f" ({sparse[0]})" if sparse else "")
+                    + (f" ({no_returns[0]})" if no_returns else "")
                 )
             write_locations_csv(tmp / layout.test.csv, names, np.array(positions).reshape(-1, 2))
     finally:
         seq.close()
+    seq.notes += _listed("scans without returns, left out", no_returns)
+    seq.notes += _listed("submaps skipped, too few points", sparse)
     doc["runs"][run] = {**seq.info, "scans_used": len(seq.labels), "submaps": len(names)}
     atomic_write_text(out / dataset / SEQUENCE_FILE, json.dumps(doc, indent=2) + "\n")
     runs = sorted(p.name for p in (out / dataset).iterdir() if p.is_dir() and p.name[0] != ".")
@@ -540,5 +668,12 @@ def prepare_sequence(
         [{"name": dataset, "runs": runs, "whole_area": True, "neighbour_radius": 25.0}],
     )
     return SequenceResult(
-        out / dataset / run, len(names), len(seq.labels), padded, empty, seq.notes
+        out / dataset / run,
+        len(names),
+        len(seq.labels),
+        padded,
+        empty,
+        seq.notes,
+        pre.frame,
+        len(sparse),
     )

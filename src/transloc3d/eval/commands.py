@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
@@ -47,7 +48,11 @@ def register(subparsers) -> None:
         "Euclidean descriptor distance) against the scans at least --time-window s older; a "
         "match within --revisit m is a true loop, beyond --not-revisit m a false one (the band "
         "between is left out). The descriptor-distance threshold is swept over every distinct "
-        "top-1 distance; prints F1-max and the recall at 100% precision.",
+        "top-1 distance; prints F1-max and the recall at 100%% precision. The submaps' frame is "
+        "the sequence's (prepare-sequence --frame; sensor, the peers' protocol, by default) and "
+        "is stated in the output. --save-threshold stores the F1-max threshold in a place "
+        "index of the same checkpoint and preprocessing, so that its queries are marked known "
+        "or unknown places.",
     )
     lc.add_argument("--checkpoint", required=True, type=Path, metavar="CKPT")
     lc.add_argument(
@@ -64,6 +69,12 @@ def register(subparsers) -> None:
     )
     lc.add_argument("--json", type=Path, metavar="FILE", help="write the curve and matches here")
     lc.add_argument("--plot", type=Path, metavar="PNG", help="write the precision-recall curve")
+    lc.add_argument(
+        "--save-threshold",
+        type=Path,
+        metavar="INDEX",
+        help="store the F1-max descriptor distance as this index's match threshold",
+    )
     lc.add_argument("--batch-size", type=int, default=16)
     lc.add_argument("--device", default="cpu")
     lc.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -132,7 +143,14 @@ def _cmd_loop_closure(args: argparse.Namespace) -> int:
     if args.json:
         _write_json(args.json, result.to_dict())
         print(f"results: {args.json}")
-    if args.plot:
+    if args.save_threshold:
+        from transloc3d.retrieval.threshold import save_loop_closure_threshold
+
+        value = save_loop_closure_threshold(result, args.save_threshold)
+        print(f"match threshold {value:.4g} (F1-max) saved in {args.save_threshold}")
+    if args.plot and not result.measurable:
+        print(f"plot: not written ({args.plot}): nothing to measure", file=sys.stderr)
+    elif args.plot:
         from transloc3d.viz.curves import plot_precision_recall
 
         label = Path(args.checkpoint).name

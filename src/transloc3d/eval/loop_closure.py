@@ -16,7 +16,12 @@ query whose top-1 distance is at most ``t`` is a positive prediction:
 Precision = TP / (TP + FP) and recall = TP / (TP + FN), both 0 where TP = 0. The thresholds
 swept are every distinct top-1 distance, so the curve is exact rather than sampled on a grid.
 F1-max is the largest 2PR / (P + R); the recall at 100 % precision the largest recall among
-thresholds with no false positive (0 when there is none).
+thresholds with no false positive (0 when there is none). A sequence in which no query has a
+true revisit has nothing to measure: the result says so (``measurable``) instead of an F1 of 0.
+
+The frame of the submaps is the sequence's (``prepare-sequence --frame``): ``sensor``, each
+scan in its own frame, is the peers' protocol; ``world`` hands the model each scan's true
+heading. It is stated in the summary and the JSON.
 """
 
 from __future__ import annotations
@@ -88,6 +93,9 @@ class LoopClosureResult:
     sequence: str = ""
     checkpoint: str = ""
     checkpoint_hash: str = ""
+    #: The submaps' frame convention (transloc3d.data.frames), or "" when the sequence does not
+    #: record it.
+    frame: str = ""
     extra: dict = field(default_factory=dict)
 
     @property
@@ -98,13 +106,42 @@ class LoopClosureResult:
     def revisits(self) -> int:
         return int(self.is_revisit.sum())
 
+    @property
+    def measurable(self) -> bool:
+        """Whether any query has a true revisit: without one, precision and recall are
+        undefined and F1-max (0) measures nothing."""
+        return self.revisits > 0
+
+    def frame_line(self) -> str:
+        """The frame of the submaps, as the summary's protocol line states it."""
+        from transloc3d.data.frames import SENSOR, describe_frame
+
+        if not self.frame:
+            return "frame: not recorded (a sequence prepared before frames were recorded)"
+        line = f"frame: {describe_frame(self.frame)}"
+        if self.frame != SENSOR:
+            line += (
+                "; the model is handed each scan's true heading, unlike the published KITTI "
+                "figures (sensor frame)"
+            )
+        return line
+
     def summary(self) -> str:
-        """A few lines for the terminal, the protocol's parameters included."""
+        """A few lines for the terminal, the protocol's parameters and frame included."""
         at = "-" if self.f1_threshold is None else f"{self.f1_threshold:.4g}"
         lines = [
             f"loop closure on {self.sequence or 'the sequence'}: {self.scans} scans, "
             f"{self.queries} queries, {self.revisits} true revisits",
-            f"protocol: {self.params.describe()}",
+            f"protocol: {self.params.describe()}; {self.frame_line()}",
+        ]
+        if not self.measurable:
+            lines.append(
+                f"nothing to measure: no query has a true revisit (a scan >= "
+                f"{self.params.time_window_s:g} s older within {self.params.revisit_m:g} m), so "
+                "precision, recall and F1-max are undefined"
+            )
+            return "\n".join(lines)
+        lines += [
             f"F1-max {self.f1_max:.4f} at descriptor distance {at} "
             f"(precision {self.f1_precision:.4f}, recall {self.f1_recall:.4f})",
             f"recall at 100 % precision: {self.recall_at_100_precision:.4f}",
@@ -119,7 +156,12 @@ class LoopClosureResult:
             "sequence": self.sequence,
             "checkpoint": self.checkpoint,
             "checkpoint_hash": self.checkpoint_hash,
-            "protocol": {**asdict(self.params), "thresholds": "every distinct top-1 distance"},
+            "protocol": {
+                **asdict(self.params),
+                "thresholds": "every distinct top-1 distance",
+                "frame": self.frame or None,
+            },
+            "measurable": self.measurable,
             "scans": self.scans,
             "queries": self.queries,
             "revisits": self.revisits,
@@ -268,4 +310,5 @@ def evaluate_loop_closure(
     result.sequence = str(seq.path)
     result.checkpoint = "" if ckpt.path is None else str(Path(ckpt.path))
     result.checkpoint_hash = ckpt.hash
+    result.frame = "" if seq.preprocess is None else seq.preprocess.frame
     return result

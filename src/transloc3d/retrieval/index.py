@@ -10,7 +10,9 @@ loading never runs code from the file) holding:
 
 - ``header``: UTF-8 JSON bytes: schema and version, the model's hash (its config) and the
   checkpoint's hash (config and weights), the descriptor size, the kind and its parameters, the
-  preprocessing of raw scans (or null), the entry count and a SHA-256 of the payload;
+  preprocessing of raw scans (or null; its ``frame`` is the frame convention of the entries),
+  the match threshold (or null) and where it came from, the entry count and a SHA-256 of the
+  payload;
 - ``index``: the bytes of ``faiss.serialize_index``; ``positions``: (n, d) float64;
   ``metadata``: UTF-8 JSON bytes, one object per entry (run, timestamp, file, extra).
 
@@ -33,7 +35,9 @@ from transloc3d.data.preprocess import SubmapPreprocess
 from transloc3d.utils.io import atomic_path
 
 SCHEMA = "transloc3d.place_index"
-SCHEMA_VERSION = 1
+#: 2 added the match threshold; version 1 files are read as having none.
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 KINDS = ("flat", "ivf", "hnsw")
 
 
@@ -137,19 +141,22 @@ class EntryMeta:
 
 @dataclass
 class PlaceMatch:
-    """One retrieved database entry."""
+    """One retrieved database entry. ``known``: whether its descriptor distance is within the
+    index's match threshold (a known place) or not; None when no threshold is set."""
 
     rank: int
     entry: int
     distance: float
     position: np.ndarray
     meta: EntryMeta
+    known: bool | None = None
 
     def to_dict(self) -> dict:
         return {
             "rank": self.rank,
             "entry": self.entry,
             "distance": self.distance,
+            "known": self.known,
             "position": self.position.tolist(),
             **self.meta.to_dict(),
         }
@@ -168,6 +175,8 @@ class IndexHeader:
     position_dims: int
     count: int = 0
     model_config: dict | None = None
+    match_threshold: float | None = None
+    match_threshold_source: str = ""
     payload_sha256: str = ""
     schema: str = SCHEMA
     version: int = SCHEMA_VERSION
@@ -215,6 +224,9 @@ class PlaceIndex:
         self.preprocess: SubmapPreprocess | None = preprocess
         self.position_dims = int(position_dims)
         self.model_config = model_config
+        #: Descriptor distance beyond which a query is "not a known place" (None: no verdict).
+        self.threshold: float | None = None
+        self.threshold_source = ""
         self.path: Path | None = None
         self.positions = np.zeros((0, self.position_dims))
         self.metadata: list[EntryMeta] = []
@@ -362,15 +374,31 @@ class PlaceIndex:
         d2, ids = self._index.search(q, k)
         return np.sqrt(np.maximum(d2, 0.0)), ids.astype(np.int64)
 
-    def query(self, descriptor, k: int = 5) -> list[PlaceMatch]:
-        """The top-k entries of one descriptor, with their positions and metadata."""
+    def query(self, descriptor, k: int = 5, threshold: float | None = None) -> list[PlaceMatch]:
+        """The top-k entries of one descriptor, with their positions and metadata, each marked
+        known or not by ``threshold`` (default: the index's own, see :meth:`set_threshold`)."""
         d, ids = self.search(np.asarray(descriptor).reshape(1, -1), k)
+        limit = self.threshold if threshold is None else _check_threshold(threshold)
         # An approximate index may return fewer than k entries (id -1).
         return [
-            PlaceMatch(r, int(i), float(dist), self.positions[i].copy(), self.metadata[i])
+            PlaceMatch(
+                r,
+                int(i),
+                float(dist),
+                self.positions[i].copy(),
+                self.metadata[i],
+                None if limit is None else bool(dist <= limit),
+            )
             for r, (dist, i) in enumerate(zip(d[0], ids[0], strict=True))
             if i >= 0
         ]
+
+    def set_threshold(self, threshold: float | None, source: str = "") -> None:
+        """The descriptor distance up to which a match is a known place (saved with the index);
+        ``source`` says where it came from (set by hand, a loop-closure calibration). None
+        removes it."""
+        self.threshold = None if threshold is None else _check_threshold(threshold)
+        self.threshold_source = "" if threshold is None else str(source)
 
     def descriptors(self) -> np.ndarray:
         """(n, D) float32 descriptors of every entry, reconstructed from the index."""
@@ -417,6 +445,8 @@ class PlaceIndex:
             self.position_dims,
             len(self),
             self.model_config,
+            self.threshold,
+            self.threshold_source,
         )
 
     def save(self, path: str | os.PathLike | None = None) -> Path:
@@ -475,10 +505,10 @@ class PlaceIndex:
             raise PlaceIndexError(f"{path}: unreadable index header ({exc})") from None
         if not isinstance(head, dict) or head.get("schema") != SCHEMA:
             raise PlaceIndexError(f"{path}: not a transloc3d place index (schema {SCHEMA})")
-        if head.get("version") != SCHEMA_VERSION:
+        if head.get("version") not in READABLE_VERSIONS:
             raise PlaceIndexError(
                 f"{path}: index schema version {head.get('version')!r}, this transloc3d reads "
-                f"{SCHEMA_VERSION}"
+                f"{', '.join(map(str, READABLE_VERSIONS))}"
             )
         try:
             header = IndexHeader(**head)
@@ -502,6 +532,8 @@ class PlaceIndex:
                 position_dims=header.position_dims,
                 model_config=header.model_config,
             )
+            if header.match_threshold is not None:
+                out.set_threshold(header.match_threshold, header.match_threshold_source)
         except (TypeError, ValueError) as exc:
             raise PlaceIndexError(f"{path}: malformed index header ({exc})") from None
         out.path = path
@@ -539,6 +571,14 @@ class PlaceIndex:
             self._gpu_res = faiss.StandardGpuResources()
             self._index = faiss.index_cpu_to_gpu(self._gpu_res, device, self._index)
         return self
+
+
+def _check_threshold(value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"match threshold {value!r} is not a number")
+    if not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"match threshold {value!r} must be a finite distance >= 0")
+    return float(value)
 
 
 def _on_gpu(index) -> bool:

@@ -1,10 +1,16 @@
 """The place recogniser: a network and a place index, fed with what a robot has.
 
 ``add`` and ``query`` take a raw scan in metres in the sensor frame and prepare it exactly as
-`prepare-sequence` prepares a submap (``preprocess_points``: crop around the sensor, non-finite
-points and ground removed, resampled to 4096 points, scaled into [-1, 1]), with the parameters
-stored in the index, so that queries are prepared as the database was. ``prepared=True`` says
-that the cloud already is a submap in [-1, 1] (a benchmark ``.bin``).
+`prepare-sequence` prepares a submap: brought into the index's frame convention
+(``scan_to_frame``: as it is for ``sensor``, turned by the rotation of ``pose`` for ``world``),
+then ``preprocess_points`` (crop around the sensor, non-finite points and ground removed,
+resampled to 4096 points, scaled into [-1, 1]), with the parameters stored in the index. A scan
+that is in the database therefore finds itself at distance 0. ``prepared=True`` says that the
+cloud already is a submap in [-1, 1] (a benchmark ``.bin``).
+
+With a match threshold (``PlaceIndex.set_threshold``, or calibrated by `loop-closure`), each
+match says whether it is a known place, and :meth:`PlaceRecognizer.recognise` answers "not a
+known place" with None.
 
 No CLI code and no global state: a ROS node can hold one recogniser per map.
 """
@@ -18,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from transloc3d.data.frames import scan_to_frame
 from transloc3d.data.preprocess import SubmapPreprocess, preprocess_points
 from transloc3d.models.checkpoint import config_hash, read_checkpoint, weights_hash
 from transloc3d.retrieval.index import EntryMeta, IndexSpec, PlaceIndex, PlaceIndexError, PlaceMatch
@@ -123,9 +130,11 @@ class PlaceRecognizer:
 
     # --- clouds -------------------------------------------------------------------------------
 
-    def prepare(self, points, prepared: bool = False, name: str = "cloud") -> np.ndarray:
+    def prepare(self, points, prepared: bool = False, name: str = "cloud", pose=None) -> np.ndarray:
         """The submap that is embedded: ``points`` itself if ``prepared``, else the raw scan
-        through the index's preprocessing. ``name`` (a file, say) goes into error messages."""
+        brought into the index's frame (``pose``: the scan's pose, sensor to world, as a 4 x 4,
+        3 x 4 or 3 x 3 matrix; needed by a ``world`` index, unused by a ``sensor`` one) and
+        through its preprocessing. ``name`` (a file, say) goes into error messages."""
         pts = np.asarray(points)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise CloudError(f"{name}: expected (n, 3) points, got shape {pts.shape}")
@@ -154,40 +163,74 @@ class PlaceRecognizer:
                 "built from prepared submaps); pass prepared submaps"
             )
         try:
-            return preprocess_points(pts, self.preprocess)
+            framed = scan_to_frame(pts, self.preprocess.frame, pose, name)
+            return preprocess_points(framed, self.preprocess)
         except ValueError as exc:
-            raise CloudError(f"{name}: {exc}") from None
+            raise CloudError(str(exc) if str(exc).startswith(name) else f"{name}: {exc}") from None
 
-    def describe(self, clouds, prepared: bool = False, names=None) -> np.ndarray:
-        """(len(clouds), D) descriptors of a list of clouds (see :meth:`prepare`)."""
+    def describe(self, clouds, prepared: bool = False, names=None, poses=None) -> np.ndarray:
+        """(len(clouds), D) descriptors of a list of clouds (see :meth:`prepare`); ``poses``:
+        one per cloud, or None."""
         clouds = list(clouds)
         names = list(names) if names is not None else [f"cloud {i}" for i in range(len(clouds))]
-        subs = [self.prepare(c, prepared, n) for c, n in zip(clouds, names, strict=True)]
+        poses = list(poses) if poses is not None else [None] * len(clouds)
+        subs = [
+            self.prepare(c, prepared, n, p) for c, n, p in zip(clouds, names, poses, strict=True)
+        ]
         tensors = [torch.from_numpy(s).float() for s in subs]
         return self.model.embed(tensors, batch_size=self.batch_size).cpu().numpy()
 
     # --- database -----------------------------------------------------------------------------
 
-    def add(self, points, position, meta=None, prepared: bool = False) -> int:
-        """Add one place; returns its entry id."""
-        desc = self.describe([points], prepared, ["cloud to add"])
+    def add(self, points, position, meta=None, prepared: bool = False, pose=None) -> int:
+        """Add one place; returns its entry id. ``pose``: see :meth:`prepare`."""
+        desc = self.describe([points], prepared, ["cloud to add"], [pose])
         return int(self.index.add(desc, np.asarray(position, float).reshape(1, -1), [meta])[0])
 
-    def add_many(self, clouds, positions, metas=None, prepared: bool = False) -> np.ndarray:
+    def add_many(
+        self, clouds, positions, metas=None, prepared: bool = False, poses=None
+    ) -> np.ndarray:
         """Add several places at once (faster: batched embedding); returns their ids."""
         clouds = list(clouds)
-        desc = self.describe(clouds, prepared)
+        desc = self.describe(clouds, prepared, poses=poses)
         pos = np.asarray(positions, float).reshape(len(clouds), -1)
         return self.index.add(desc, pos, metas)
 
     def query(
-        self, points, k: int = 5, prepared: bool = False, name: str = "query"
+        self,
+        points,
+        k: int = 5,
+        prepared: bool = False,
+        name: str = "query",
+        pose=None,
+        threshold: float | None = None,
     ) -> list[PlaceMatch]:
-        """The k nearest places of one cloud, nearest first."""
+        """The k nearest places of one cloud, nearest first; ``pose``: see :meth:`prepare`;
+        each match marked known or not by ``threshold`` (default: the index's)."""
         if len(self.index) == 0:
             raise PlaceIndexError(f"{self.index._where()}: the database is empty (0 entries)")
-        desc = self.describe([points], prepared, [name])
-        return self.index.query(desc[0], k)
+        desc = self.describe([points], prepared, [name], [pose])
+        return self.index.query(desc[0], k, threshold)
+
+    def recognise(
+        self,
+        points,
+        prepared: bool = False,
+        name: str = "query",
+        pose=None,
+        threshold: float | None = None,
+    ) -> PlaceMatch | None:
+        """The known place a cloud shows: its nearest entry if within the match threshold
+        (``threshold``, default the index's), else None: not a known place. An index without
+        a threshold is refused (there is no way to tell)."""
+        if threshold is None and self.index.threshold is None:
+            raise PlaceIndexError(
+                f"{self.index._where()}: no match threshold, so no way to tell a known place "
+                "from an unknown one: pass threshold=, set one (PlaceIndex.set_threshold), or "
+                "calibrate one with `transloc3d loop-closure --save-threshold`"
+            )
+        best = self.query(points, 1, prepared, name, pose, threshold)[0]
+        return best if best.known else None
 
     def save(self, path: str | os.PathLike | None = None) -> Path:
         """Write the index (with the model's hashes and the preprocessing) atomically."""
