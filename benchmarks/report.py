@@ -343,7 +343,56 @@ def retrieval_table(payload: dict) -> str:
     return "\n".join(lines)
 
 
+def frames_table(payload: dict) -> str:
+    """benchmarks/frames.py: raw queries against single-scan databases, per frame convention."""
+    env, rec = payload["environment"], payload["recording"]
+    cfg = rec["config"]
+    lines = [
+        f"`{env['command']}` ({env['date'][:10]}): a synthetic recording of {rec['scans']} scans "
+        f"({cfg['sensor']['beams']}-beam rotating LiDAR about every {cfg['scan_spacing']:g} m, "
+        f"laps of {' and '.join(map(str, rec['laps']))} scans); database: every scan of lap 1",
+        "",
+        "| model | database frame, query | lap 1 queries (in the database): found itself "
+        "| median top-1 error m | within 3 m | lap 2 queries (revisits): median top-1 error m "
+        "| within 3 / 5 m |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for model, cases in payload["models"].items():
+        for case, row in cases.items():
+            if case == "checkpoint":
+                continue
+            a, b = row["lap 1 (in the database)"], row["lap 2 (revisits)"]
+            lines.append(
+                f"| {model} | {case} | {a['found_itself']} / {a['queries']} "
+                f"| {a['median_error_m']:.1f} | {a['within_3m']} / {a['queries']} "
+                f"| {b['median_error_m']:.1f} | {b['within_3m']} / {b['within_5m']} of "
+                f"{b['queries']} |"
+            )
+    return "\n".join(lines)
+
+
+def query_startup_table(payload: dict) -> str:
+    """benchmarks/query_startup.py: one `index query`, whole and by stage."""
+    env = payload["environment"]
+    stages = list(payload["compiled"]["stages_s"])
+    lines = [
+        f"`{env['command']}` ({env['date'][:10]}): {env['cpu']}, {payload['cores']} "
+        f"cores, fp32 GEMM peak read {payload['gemm_peak_gflops']:.0f} GFLOP/s, torch "
+        f"{env['torch']}; medians of fresh processes",
+        "",
+        "| bytecode | whole command s | " + " | ".join(s.replace("_", " ") for s in stages) + " |",
+        "|---|---|" + "---|" * len(stages),
+    ]
+    for key, label in (("compiled", "compiled (.pyc)"), ("no_bytecode", "compiled at start")):
+        row = payload[key]
+        cells = " | ".join(f"{row['stages_s'][s]:.2f}" for s in stages)
+        lines.append(f"| {label} | {row['command_s']:.2f} | {cells} |")
+    return "\n".join(lines)
+
+
 RENDERERS = {
+    "frames": frames_table,
+    "query_startup": query_startup_table,
     "retrieval": retrieval_table,
     "first_command": first_command_table,
     "sparse_conv": sparse_conv_table,
