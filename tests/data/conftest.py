@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transloc3d.data.benchmark import BUILTIN_LAYOUTS, write_bin, write_locations_csv
+from transloc3d.data.benchmark.files import write_bin, write_locations_csv
+from transloc3d.data.benchmark.layout import BUILTIN_LAYOUTS
 
 
 def _cloud(seed: int) -> np.ndarray:
@@ -46,5 +47,5 @@ def cli_main(monkeypatch):
     these tests do not depend on the other stages' imports."""
     from transloc3d import cli
 
-    monkeypatch.setattr(cli, "COMMAND_MODULES", ("transloc3d.data.commands",))
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ("transloc3d.cli.data",))
     return cli.main

@@ -9,8 +9,9 @@ import numpy as np
 import torch
 
 from tests.recordings import write_pcd  # noqa: F401 (the street tests write PCD through it)
-from transloc3d.data.benchmark import DatasetLayout, FolderSpec, write_bin, write_locations_csv
-from transloc3d.data.protocol import write_protocol_file
+from transloc3d.data.benchmark.files import write_bin, write_locations_csv
+from transloc3d.data.benchmark.layout import DatasetLayout, FolderSpec
+from transloc3d.data.benchmark.protocol import write_protocol_file
 from transloc3d.models import build_model
 from transloc3d.models.checkpoint import save_checkpoint
 
@@ -21,7 +22,7 @@ LAYOUT = DatasetLayout(
     FolderSpec("pointcloud_20m_10overlap", "pointcloud_locations_20m_10overlap.csv"),
     FolderSpec("pointcloud_20m", "pointcloud_locations_20m.csv"),
 )
-COMMANDS = ("transloc3d.data.commands", "transloc3d.eval.commands", "transloc3d.retrieval.commands")
+COMMANDS = ("transloc3d.cli.data", "transloc3d.cli.eval", "transloc3d.cli.index")
 
 
 def make_checkpoint(path: Path, seed: int = 0, config: dict | None = None) -> Path:

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from tests.eval.helpers import make_checkpoint, place_cloud, write_dataset
-from transloc3d.data.benchmark import write_bin, write_locations_csv
-from transloc3d.data.protocol import build_test_sets
+from transloc3d.data.benchmark.files import write_bin, write_locations_csv
+from transloc3d.data.benchmark.protocol import build_test_sets
 from transloc3d.eval.evaluate import (
     _write_cache,
     descriptor_cache_key,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tests.eval.helpers import make_checkpoint, prepare_street_sequence
-from transloc3d.eval.loop_closure import LoopClosureParams, loop_closure
+from transloc3d.eval.loops import LoopClosureParams, loop_closure
 from transloc3d.retrieval.index import PlaceIndex
 
 # Eight scans, 10 s apart, on the x axis (metres); 1-D descriptors.  Window 30 s, 3 m, 20 m.

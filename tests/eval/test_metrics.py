@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transloc3d.data.protocol import EvalSets
+from transloc3d.data.benchmark.protocol import EvalSets
 from transloc3d.eval.metrics import (
     N_MAX,
     average_pairs,

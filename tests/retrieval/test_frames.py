@@ -15,7 +15,7 @@ import pytest
 
 from tests.eval.helpers import make_checkpoint
 from tests.recordings import FORMATS, pose, write_recording
-from transloc3d.data.formats import read_pcd
+from transloc3d.data.lidar.formats import read_pcd
 from transloc3d.retrieval.index import PlaceIndex
 from transloc3d.retrieval.recognizer import CloudError, PlaceRecognizer
 

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from transloc3d.data.preprocess import SubmapPreprocess
+from transloc3d.data.lidar.preprocess import SubmapPreprocess
 from transloc3d.retrieval.index import (
     EntryMeta,
     IndexSpec,

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from tests.eval.helpers import make_checkpoint, place_cloud, street_scan, street_world
-from transloc3d.data.preprocess import SubmapPreprocess, preprocess_points
+from transloc3d.data.lidar.preprocess import SubmapPreprocess, preprocess_points
 from transloc3d.models.checkpoint import read_checkpoint
 from transloc3d.retrieval.index import PlaceIndex, PlaceIndexError
 from transloc3d.retrieval.recognizer import CloudError, PlaceRecognizer

@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transloc3d.data.benchmark import DatasetLayout, FolderSpec, write_bin, write_locations_csv
-from transloc3d.data.protocol import ALL_BUT_LAST, write_protocol_file
+from transloc3d.data.benchmark.files import write_bin, write_locations_csv
+from transloc3d.data.benchmark.layout import DatasetLayout, FolderSpec
+from transloc3d.data.benchmark.protocol import ALL_BUT_LAST, write_protocol_file
 from transloc3d.train.config import config_from_mapping
 
 SPEC = FolderSpec("submaps", "locations.csv")

@@ -59,5 +59,5 @@ def viz_main(monkeypatch):
     """The real `transloc3d` entry point with only this stage's subcommands registered."""
     from transloc3d import cli
 
-    monkeypatch.setattr(cli, "COMMAND_MODULES", ("transloc3d.viz.commands",))
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ("transloc3d.cli.show",))
     return cli.main

@@ -9,8 +9,8 @@ import torch
 
 from tests.viz.conftest import tiny_model
 from tests.viz.helpers import count_colour, hex_rgb, png_size, read_rgb
-from transloc3d.data.benchmark import read_bin
-from transloc3d.data.protocol import build_test_sets
+from transloc3d.data.benchmark.files import read_bin
+from transloc3d.data.benchmark.protocol import build_test_sets
 from transloc3d.models.config import TransLoc3DConfig
 from transloc3d.viz.arf import (
     BRANCH_COLOURS,

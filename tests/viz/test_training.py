@@ -8,8 +8,8 @@ import pytest
 
 from tests.viz.helpers import count_colour, hex_rgb, png_size, read_rgb
 from transloc3d.cli import main
+from transloc3d.cli.show import run_labels
 from transloc3d.train.log import read_run_log
-from transloc3d.viz.commands import run_labels
 from transloc3d.viz.training import lr_changes, plot_training_curves
 
 EXPECTED = (1100, 450)  # FIGSIZE (11 x 4.5 in) at 100 dpi

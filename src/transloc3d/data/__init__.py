@@ -1,1 +1,2 @@
-"""Datasets: the PointNetVLAD benchmark layout and protocol, the synthetic city, own LiDAR."""
+"""Data: the PointNetVLAD benchmark and its protocol (``data.benchmark``), the user's own LiDAR
+(``data.lidar``) and the synthetic city (``data.synth``)."""

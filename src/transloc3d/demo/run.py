@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from transloc3d.errors import InputError
 from transloc3d.utils.io import atomic_write_text
 
 #: The training recipe of the demo (the paper's, sized for minutes on 2 CPU cores); the same
@@ -108,7 +109,7 @@ def shortened_schedule(schedule: dict, epochs: int) -> dict:
     learning-rate milestone keeps its place as a fraction of the run (those that would fall on
     or after the last epoch are dropped)."""
     if epochs < 1:
-        raise ValueError(f"epochs must be at least 1 (got {epochs})")
+        raise InputError(f"epochs must be at least 1 (got {epochs})")
     scale = epochs / schedule["epochs"]
     milestones = sorted({max(1, round(m * scale)) for m in schedule["milestones"]})
     return {**schedule, "epochs": epochs, "milestones": [m for m in milestones if m < epochs]}

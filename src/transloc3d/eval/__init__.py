@@ -1,7 +1,7 @@
 """Evaluation under the PointNetVLAD protocol: recall metrics, descriptors, loop closure.
 
 ``evaluate_checkpoint(s)`` (``eval.evaluate``), ``loop_closure`` / ``evaluate_loop_closure``
-(``eval.loop_closure``) and the metrics (``eval.metrics``) are importable from here; they load
+(``eval.loops``) and the metrics (``eval.metrics``) are importable from here; they load
 lazily so that `transloc3d --help` stays fast.
 """
 
@@ -15,10 +15,10 @@ _EXPORTS = {
     "Evaluation": "transloc3d.eval.evaluate",
     "CheckpointEvaluation": "transloc3d.eval.evaluate",
     "DatasetEvaluation": "transloc3d.eval.evaluate",
-    "LoopClosureParams": "transloc3d.eval.loop_closure",
-    "LoopClosureResult": "transloc3d.eval.loop_closure",
-    "loop_closure": "transloc3d.eval.loop_closure",
-    "evaluate_loop_closure": "transloc3d.eval.loop_closure",
+    "LoopClosureParams": "transloc3d.eval.loops",
+    "LoopClosureResult": "transloc3d.eval.loops",
+    "loop_closure": "transloc3d.eval.loops",
+    "evaluate_loop_closure": "transloc3d.eval.loops",
     "evaluate_sets": "transloc3d.eval.metrics",
     "RecallResult": "transloc3d.eval.metrics",
     "PairRecall": "transloc3d.eval.metrics",

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from transloc3d.data.benchmark import read_bin
+from transloc3d.data.benchmark.files import read_bin
 
 
 def embed_files(

@@ -25,7 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from transloc3d.data.protocol import CACHE_DIRNAME, EvalSets, build_test_sets, settings_for_root
+from transloc3d.data.benchmark.protocol import (
+    CACHE_DIRNAME,
+    EvalSets,
+    build_test_sets,
+    settings_for_root,
+)
+from transloc3d.errors import InputError, MissingFileError
 from transloc3d.eval.descriptors import embed_files
 from transloc3d.eval.metrics import N_MAX, PairRecall, evaluate_sets
 from transloc3d.models.checkpoint import Checkpoint, read_checkpoint
@@ -167,7 +173,7 @@ def _files_fingerprint(root: Path, files: list[str]) -> str:
         try:
             st = os.stat(root / f)
         except FileNotFoundError:
-            raise FileNotFoundError(
+            raise MissingFileError(
                 f"{root / f}: submap listed by the test set is missing"
             ) from None
         h.update(f"{f}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
@@ -267,13 +273,13 @@ def resolve_test_sets(root: str | os.PathLike, datasets: list[str] | None) -> li
     available = available_test_sets(root)
     if not datasets:
         if not available:
-            raise FileNotFoundError(
+            raise MissingFileError(
                 f"{root}: no test set (no oxford/, inhouse_datasets/ or folder with protocol.json)"
             )
         return available
     unknown = [d for d in datasets if d not in available]
     if unknown:
-        raise ValueError(
+        raise InputError(
             f"{root}: no test set {', '.join(map(repr, unknown))} "
             f"(available: {', '.join(available) or 'none'})"
         )
@@ -345,7 +351,7 @@ def evaluate_checkpoints(
 ) -> Evaluation:
     """Several checkpoints on the same test sets (built once); see :func:`evaluate_checkpoint`."""
     if not checkpoints:
-        raise ValueError("evaluate_checkpoints needs at least one checkpoint")
+        raise InputError("evaluate_checkpoints needs at least one checkpoint")
     names = resolve_test_sets(root, datasets)
     # Read every checkpoint first so that a bad file fails before any descriptor is computed.
     ckpts = [c if isinstance(c, Checkpoint) else read_checkpoint(c) for c in checkpoints]

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from transloc3d.errors import InputError
+
 #: Recall@1..N_MAX is reported, as the paper's Recall@N figures.
 N_MAX = 25
 
@@ -42,7 +44,7 @@ def exact_top_k(
     db = torch.as_tensor(np.asarray(database), dtype=torch.float64)
     qs = torch.as_tensor(np.asarray(queries), dtype=torch.float64)
     if db.ndim != 2 or qs.ndim != 2 or db.shape[1] != qs.shape[1]:
-        raise ValueError(f"descriptor shapes {tuple(db.shape)} and {tuple(qs.shape)} do not match")
+        raise InputError(f"descriptor shapes {tuple(db.shape)} and {tuple(qs.shape)} do not match")
     n, dim = db.shape
     k = min(k, n)
     idx_out = np.zeros((qs.shape[0], k), dtype=np.int64)
@@ -133,7 +135,7 @@ def pair_recall(
     """Recall@1..n_max and AR@1% of one pair; ``true_neighbours[i]`` are the database indices
     within the radius of query i (queries with none are not counted)."""
     if len(true_neighbours) != len(queries):
-        raise ValueError(f"{len(queries)} queries but {len(true_neighbours)} neighbour lists")
+        raise InputError(f"{len(queries)} queries but {len(true_neighbours)} neighbour lists")
     n_db = len(database)
     k1 = one_percent_k(n_db)
     valid = [i for i, t in enumerate(true_neighbours) if len(t)]
@@ -186,14 +188,14 @@ def average_pairs(name: str, pairs: list[PairRecall]) -> RecallResult:
 
 
 def evaluate_sets(sets, descriptors: list[np.ndarray], n_max: int = N_MAX) -> RecallResult:
-    """Metrics of an :class:`~transloc3d.data.protocol.EvalSets` given each run's database
+    """Metrics of an :class:`~transloc3d.data.benchmark.protocol.EvalSets` given each run's database
     descriptors (``descriptors[r]`` is (len(sets.db_files[r]), D)); a run's queries are rows
     ``sets.query_indices[r]`` of its own database."""
     if len(descriptors) != len(sets.run_names):
-        raise ValueError(f"{len(descriptors)} descriptor arrays for {len(sets.run_names)} runs")
+        raise InputError(f"{len(descriptors)} descriptor arrays for {len(sets.run_names)} runs")
     for r, (d, files) in enumerate(zip(descriptors, sets.db_files, strict=True)):
         if len(d) != len(files):
-            raise ValueError(f"run {sets.run_names[r]}: {len(d)} descriptors, {len(files)} submaps")
+            raise InputError(f"run {sets.run_names[r]}: {len(d)} descriptors, {len(files)} submaps")
     pairs = []
     for d, q in sets.pairs():
         queries = np.asarray(descriptors[q])[sets.query_indices[q]]

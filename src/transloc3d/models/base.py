@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from transloc3d.errors import InputError
 from transloc3d.modules.segments import split_clouds
 from transloc3d.sparse import SparseTensor, collate
 
@@ -78,7 +79,7 @@ class PlaceRecognitionNet(nn.Module):
                 f"got {type(x).__name__}; use .embed() for a list of point clouds"
             )
         if x.num_channels != self.config.in_channels:
-            raise ValueError(
+            raise InputError(
                 f"{type(self).__name__}: input has {x.num_channels} feature channels, "
                 f"the config expects in_channels={self.config.in_channels}"
             )
@@ -102,23 +103,23 @@ class PlaceRecognitionNet(nn.Module):
         under ``torch.inference_mode()`` and in eval mode (running BN statistics, so each
         descriptor depends on its own cloud only); the previous train/eval mode is restored.
         A cloud with a coordinate beyond :attr:`max_abs_coordinate` is refused: raw metres
-        must first become a submap (:func:`transloc3d.data.preprocess.preprocess_points`).
+        must first become a submap (:func:`transloc3d.data.lidar.preprocess.preprocess_points`).
         """
         clouds = list(clouds)
         if not clouds:
-            raise ValueError("embed needs at least one cloud")
+            raise InputError("embed needs at least one cloud")
         for i, c in enumerate(clouds):
             c = torch.as_tensor(c)
             if c.numel() and bool(torch.isfinite(c).all()):
                 extent = float(c.abs().max())
                 if extent > self.max_abs_coordinate:
-                    raise ValueError(
+                    raise InputError(
                         f"cloud {i}: coordinates reach {extent:.3g}, but submaps lie in [-1, 1] "
                         "(raw metres? normalise the scan first, e.g. with "
-                        "transloc3d.data.preprocess.preprocess_points)"
+                        "transloc3d.data.lidar.preprocess.preprocess_points)"
                     )
         if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+            raise InputError(f"batch_size must be a positive int, got {batch_size!r}")
         device = self.device
         was_training = self.training
         self.eval()

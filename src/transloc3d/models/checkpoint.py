@@ -25,6 +25,7 @@ from typing import Any
 
 import torch
 
+from transloc3d.errors import InputError, MissingFileError
 from transloc3d.models.base import PlaceRecognitionNet
 from transloc3d.models.config import ModelConfig, config_from_dict
 from transloc3d.utils.io import atomic_path
@@ -33,7 +34,7 @@ CHECKPOINT_FORMAT = "transloc3d.checkpoint"
 CHECKPOINT_VERSION = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     """A checkpoint file that cannot be used; the message names the file."""
 
 
@@ -139,7 +140,7 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> Checkpoint:
     file raises :class:`CheckpointError` (or FileNotFoundError) naming it."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
+        raise MissingFileError(f"{path}: checkpoint not found")
     try:
         doc = torch.load(path, map_location=map_location, weights_only=True)
     except (RuntimeError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError, OSError) as exc:

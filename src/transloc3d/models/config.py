@@ -16,6 +16,7 @@ from typing import Any, ClassVar
 
 import yaml
 
+from transloc3d.errors import InputError, MissingFileError
 from transloc3d.modules.arf import MAX_BRANCHES
 from transloc3d.utils.io import atomic_write_text
 
@@ -30,13 +31,13 @@ class _Config:
         """Build from a mapping; missing keys take their defaults."""
         where = f"model config {source}" if source else "model config"
         if not isinstance(data, dict):
-            raise ValueError(f"{where}: expected a mapping, got {type(data).__name__}")
+            raise InputError(f"{where}: expected a mapping, got {type(data).__name__}")
         hints = typing.get_type_hints(cls)
         known = [f.name for f in fields(cls)]
         kwargs = {}
         for key, value in data.items():
             if key not in known:
-                raise ValueError(
+                raise InputError(
                     f"{where}: unknown key {key!r} for model {cls.MODEL!r} "
                     f"(known keys: {', '.join(known)})"
                 )
@@ -44,7 +45,7 @@ class _Config:
         try:
             return cls(**kwargs)
         except ValueError as exc:
-            raise ValueError(f"{where}: {exc}") from None
+            raise InputError(f"{where}: {exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain (YAML/JSON-ready) mapping of every field; tuples become lists."""
@@ -70,7 +71,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     if typing.get_origin(hint) is tuple:
         item = typing.get_args(hint)[0]
         if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{where} must be a list, got {value!r}")
+            raise InputError(f"{where} must be a list, got {value!r}")
         return tuple(_coerce(v, item, where + " item") for v in value)
     if hint is bool:
         ok = isinstance(value, bool)
@@ -82,13 +83,13 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     else:
         ok = isinstance(value, hint)
     if not ok:
-        raise ValueError(f"{where} must be of type {hint.__name__}, got {value!r}")
+        raise InputError(f"{where} must be of type {hint.__name__}, got {value!r}")
     return value
 
 
 def _check(cond: bool, message: str) -> None:
     if not cond:
-        raise ValueError(message)
+        raise InputError(message)
 
 
 @dataclass(frozen=True)
@@ -208,10 +209,10 @@ def config_from_dict(data: dict[str, Any], source: str | None = None) -> ModelCo
     """The configuration a mapping describes; its ``name`` key selects the model."""
     where = f"model config {source}" if source else "model config"
     if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected a mapping, got {type(data).__name__}")
+        raise InputError(f"{where}: expected a mapping, got {type(data).__name__}")
     name = data.get("name")
     if name not in CONFIGS:
-        raise ValueError(f"{where}: key 'name' must be one of {', '.join(CONFIGS)}, got {name!r}")
+        raise InputError(f"{where}: key 'name' must be one of {', '.join(CONFIGS)}, got {name!r}")
     return CONFIGS[name].from_dict(data, source)
 
 
@@ -230,7 +231,7 @@ def load_config(cfg: ModelConfig | dict | str | os.PathLike) -> ModelConfig:
             return _load_yaml(path)
         if isinstance(cfg, str) and cfg in CONFIGS:
             return CONFIGS[cfg]()
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"no model config file {str(cfg)!r} (nor a model name: {', '.join(CONFIGS)})"
         )
     raise TypeError(
@@ -243,7 +244,7 @@ def _load_yaml(path: Path) -> ModelConfig:
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
-        raise ValueError(f"model config {path}: not valid YAML: {exc}") from None
+        raise InputError(f"model config {path}: not valid YAML: {exc}") from None
     return config_from_dict({} if data is None else data, source=str(path))
 
 

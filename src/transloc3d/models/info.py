@@ -14,6 +14,7 @@ from collections import defaultdict
 import torch
 from torch import nn
 
+from transloc3d.errors import InputError
 from transloc3d.sparse import Linear, SparseConv3d, SparseConvTranspose3d, SparseTensor, collate
 from transloc3d.sparse import kernel_map as km
 
@@ -104,7 +105,7 @@ def synthetic_cloud(voxels: int = 3500, voxel_size: float = 0.01, seed: int = 0)
     half-covering them, that occupy exactly ``voxels`` voxels: a stand-in for a LiDAR submap
     when counting FLOPs, whose cost depends on surface neighbourhoods, not on the point count."""
     if voxels < 1:
-        raise ValueError(f"voxels must be positive, got {voxels}")
+        raise InputError(f"voxels must be positive, got {voxels}")
     g = torch.Generator().manual_seed(seed)
 
     def rand(*shape):

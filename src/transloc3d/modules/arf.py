@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from transloc3d.errors import InputError
 from transloc3d.modules.eca import ECA
 from transloc3d.sparse import (
     BatchNorm,
@@ -37,7 +38,7 @@ def branch_layers(index: int, dilated: bool = False) -> list[tuple[int, int]]:
     the stacked branch.
     """
     if not 0 <= index < MAX_BRANCHES:
-        raise ValueError(f"branch index must lie in [0, {MAX_BRANCHES - 1}], got {index}")
+        raise InputError(f"branch index must lie in [0, {MAX_BRANCHES - 1}], got {index}")
     if dilated:
         return [] if index == 0 else [(1, 1), (3, index)]
     return [(k, 1) for k in STACKED_BRANCHES[index]]
@@ -74,7 +75,7 @@ class AdaptiveReceptiveField(nn.Module):
     ):
         super().__init__()
         if not 1 <= branches <= MAX_BRANCHES:
-            raise ValueError(f"branches must lie in [1, {MAX_BRANCHES}], got {branches}")
+            raise InputError(f"branches must lie in [1, {MAX_BRANCHES}], got {branches}")
         self.channels = channels
         self.num_branches = branches
         self.branches = nn.ModuleList(

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from transloc3d.errors import InputError
 from transloc3d.modules.segments import cloud_spans, inverse_order
 from transloc3d.sparse import BatchNorm, Linear, ReLU, SparseSequential, SparseTensor, conv_norm
 
@@ -106,7 +107,7 @@ class ExternalAttention(nn.Module):
     def __init__(self, channels: int, memory_size: int, heads: int = 2, eps: float = 1e-9):
         super().__init__()
         if channels % heads:
-            raise ValueError(f"channels ({channels}) must be divisible by heads ({heads})")
+            raise InputError(f"channels ({channels}) must be divisible by heads ({heads})")
         self.channels = channels
         self.memory_size = memory_size
         self.heads = heads
@@ -220,7 +221,7 @@ class ExternalTransformer(nn.Module):
     ):
         super().__init__()
         if len(memory_sizes) < 1:
-            raise ValueError("the external transformer needs at least one attention layer")
+            raise InputError("the external transformer needs at least one attention layer")
         self.input = linear_bn_relu(channels, channels)
         self.layers = nn.ModuleList(ExternalAttention(channels, s, heads) for s in memory_sizes)
         cat = channels * (len(memory_sizes) + 1)

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from transloc3d.errors import InputError
 from transloc3d.sparse import SparseTensor
 
 
@@ -15,7 +16,7 @@ def eca_kernel_size(channels: int, gamma: int = 2, b: int = 1) -> int:
     """ECA's adaptive kernel rule: the odd integer nearest above ``|(log2(C) + b) / gamma|``
     (k = 3 at 64 channels, 5 at 512)."""
     if channels < 1:
-        raise ValueError(f"channels must be positive, got {channels}")
+        raise InputError(f"channels must be positive, got {channels}")
     t = int(abs((math.log2(channels) + b) / gamma))
     return t if t % 2 else t + 1
 
@@ -33,7 +34,7 @@ class ECA(nn.Module):
         self.channels = channels
         self.kernel_size = eca_kernel_size(channels) if kernel_size is None else kernel_size
         if self.kernel_size % 2 != 1:
-            raise ValueError(f"ECA needs an odd kernel size, got {self.kernel_size}")
+            raise InputError(f"ECA needs an odd kernel size, got {self.kernel_size}")
         self.conv = nn.Conv1d(
             1, 1, self.kernel_size, padding=(self.kernel_size - 1) // 2, bias=False
         )

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from transloc3d.errors import InputError
 from transloc3d.modules.segments import segment_matmul_t
 from transloc3d.sparse import SparseTensor
 
@@ -79,7 +80,7 @@ class NetVLAD(nn.Module):
     def aggregate(self, x: SparseTensor) -> torch.Tensor:
         """(B, K * D) normalised VLAD vectors: the per-voxel part, before the projection."""
         if x.num_channels != self.feature_size:
-            raise ValueError(f"NetVLAD expects {self.feature_size} channels, got {x.num_channels}")
+            raise InputError(f"NetVLAD expects {self.feature_size} channels, got {x.num_channels}")
         v = F.normalize(self.vlad(x), dim=2)
         return F.normalize(v.transpose(1, 2).reshape(x.batch_size, -1), dim=1)
 

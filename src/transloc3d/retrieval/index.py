@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from transloc3d.data.preprocess import SubmapPreprocess
+from transloc3d.data.lidar.preprocess import SubmapPreprocess
+from transloc3d.errors import InputError, MissingFileError
 from transloc3d.utils.io import atomic_path
 
 SCHEMA = "transloc3d.place_index"
@@ -41,7 +42,7 @@ READABLE_VERSIONS = (1, 2)
 KINDS = ("flat", "ivf", "hnsw")
 
 
-class PlaceIndexError(ValueError):
+class PlaceIndexError(InputError):
     """An index file or an operation on an index that cannot be used; the message names it."""
 
 
@@ -71,15 +72,15 @@ class IndexSpec:
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
-            raise ValueError(f"index kind {self.kind!r}: expected one of {', '.join(KINDS)}")
+            raise InputError(f"index kind {self.kind!r}: expected one of {', '.join(KINDS)}")
         for name in ("nprobe", "train_size", "m", "ef_construction", "ef_search"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"index parameter {name} = {v!r} must be a positive integer")
+                raise InputError(f"index parameter {name} = {v!r} must be a positive integer")
         if self.nlist is not None and (
             not isinstance(self.nlist, (int, np.integer)) or self.nlist < 1
         ):
-            raise ValueError(f"index parameter nlist = {self.nlist!r} must be a positive integer")
+            raise InputError(f"index parameter nlist = {self.nlist!r} must be a positive integer")
 
     def params(self) -> dict:
         """The parameters that matter for this kind (stored in the header)."""
@@ -129,7 +130,7 @@ class EntryMeta:
         if isinstance(value, EntryMeta):
             return value
         if not isinstance(value, dict):
-            raise ValueError(
+            raise InputError(
                 f"entry metadata must be a dict or EntryMeta, got {type(value).__name__}"
             )
         d = dict(value)
@@ -212,9 +213,9 @@ class PlaceIndex:
         model_config: dict | None = None,
     ):
         if int(descriptor_size) < 1:
-            raise ValueError(f"descriptor size {descriptor_size} must be positive")
+            raise InputError(f"descriptor size {descriptor_size} must be positive")
         if int(position_dims) < 1:
-            raise ValueError(f"position_dims {position_dims} must be positive")
+            raise InputError(f"position_dims {position_dims} must be positive")
         self.spec = spec or IndexSpec()
         if isinstance(preprocess, dict):
             preprocess = SubmapPreprocess.from_dict(preprocess)
@@ -369,7 +370,7 @@ class PlaceIndex:
         if not np.isfinite(q).all():
             raise PlaceIndexError(f"{self._where()}: query descriptors contain non-finite values")
         if not isinstance(k, (int, np.integer)) or k < 1:
-            raise ValueError(f"k = {k!r} must be a positive integer")
+            raise InputError(f"k = {k!r} must be a positive integer")
         k = min(int(k), len(self))
         d2, ids = self._index.search(q, k)
         return np.sqrt(np.maximum(d2, 0.0)), ids.astype(np.int64)
@@ -453,7 +454,7 @@ class PlaceIndex:
         """Write the index to ``path`` (default: where it was loaded from) atomically."""
         path = Path(path) if path is not None else self.path
         if path is None:
-            raise ValueError("save: no path given and the index was not loaded from a file")
+            raise InputError("save: no path given and the index was not loaded from a file")
         faiss = _faiss()
         index = self._index
         if index is not None and hasattr(faiss, "index_gpu_to_cpu") and _on_gpu(index):
@@ -482,7 +483,7 @@ class PlaceIndex:
         """Read an index file; a missing, truncated, corrupt or foreign file raises naming it."""
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: index file not found")
+            raise MissingFileError(f"{path}: index file not found")
         size = path.stat().st_size
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -575,9 +576,9 @@ class PlaceIndex:
 
 def _check_threshold(value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"match threshold {value!r} is not a number")
+        raise InputError(f"match threshold {value!r} is not a number")
     if not (np.isfinite(value) and value >= 0):
-        raise ValueError(f"match threshold {value!r} must be a finite distance >= 0")
+        raise InputError(f"match threshold {value!r} must be a finite distance >= 0")
     return float(value)
 
 

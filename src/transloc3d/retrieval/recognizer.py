@@ -24,13 +24,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from transloc3d.data.frames import scan_to_frame
-from transloc3d.data.preprocess import SubmapPreprocess, preprocess_points
+from transloc3d.data.lidar.frames import scan_to_frame
+from transloc3d.data.lidar.preprocess import SubmapPreprocess, preprocess_points
+from transloc3d.errors import InputError
 from transloc3d.models.checkpoint import config_hash, read_checkpoint, weights_hash
 from transloc3d.retrieval.index import EntryMeta, IndexSpec, PlaceIndex, PlaceIndexError, PlaceMatch
 
 
-class CloudError(ValueError):
+class CloudError(InputError):
     """A point cloud that cannot be embedded (empty, non-finite, nothing left after cropping)."""
 
 

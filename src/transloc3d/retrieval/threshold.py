@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import os
 
-from transloc3d.eval.loop_closure import LoopClosureResult
-from transloc3d.eval.sequence import load_prepared_sequence
+from transloc3d.data.lidar.sequence_file import load_prepared_sequence
+from transloc3d.errors import InputError
+from transloc3d.eval.loops import LoopClosureResult
 from transloc3d.retrieval.index import PlaceIndex, PlaceIndexError
 
 
@@ -19,7 +20,7 @@ def save_loop_closure_threshold(result: LoopClosureResult, index_path: str | os.
     index = PlaceIndex.load(index_path)
     if result.f1_threshold is None:
         why = "no true revisit" if not result.measurable else "no true positive at any threshold"
-        raise ValueError(f"{result.sequence}: no F1-max threshold to save ({why})")
+        raise InputError(f"{result.sequence}: no F1-max threshold to save ({why})")
     if index.checkpoint_hash != result.checkpoint_hash:
         raise PlaceIndexError(
             f"{index_path}: holds descriptors of checkpoint {index.checkpoint_hash[:12]}, the "

@@ -18,6 +18,8 @@ import weakref
 
 import torch
 
+from transloc3d.errors import InputError
+
 AXIS_BITS = 16
 BATCH_BITS = 15
 _BIAS = 1 << (AXIS_BITS - 1)
@@ -37,18 +39,18 @@ def check_coords(coords: torch.Tensor, name: str = "coords") -> None:
     if coords.dtype not in (torch.int32, torch.int64, torch.int16):
         raise TypeError(f"{name} must have an integer dtype (int32 or int64), got {coords.dtype}")
     if coords.dim() != 2 or coords.shape[1] != 4:
-        raise ValueError(
+        raise InputError(
             f"{name} must have shape (N, 4) = (batch, x, y, z), got {tuple(coords.shape)}"
         )
     if coords.shape[0] == 0:
-        raise ValueError(f"{name} is empty: a sparse tensor needs at least one voxel")
+        raise InputError(f"{name} is empty: a sparse tensor needs at least one voxel")
     b = coords[:, 0]
     if int(b.min()) < 0 or int(b.max()) > MAX_BATCH:
-        raise ValueError(f"{name}: batch indices must lie in [0, {MAX_BATCH}]")
+        raise InputError(f"{name}: batch indices must lie in [0, {MAX_BATCH}]")
     xyz = coords[:, 1:]
     lo, hi = int(xyz.min()), int(xyz.max())
     if lo < -COORD_LIMIT or hi > COORD_LIMIT:
-        raise ValueError(
+        raise InputError(
             f"{name}: voxel coordinates span [{lo}, {hi}], beyond the hash range "
             f"[-{COORD_LIMIT}, {COORD_LIMIT}]; use a larger voxel size or normalise the cloud"
         )
@@ -87,7 +89,7 @@ def coarse_key_mask(stride: int) -> int:
     bits floors the coordinate itself (two's complement: c & -stride), with no carry: one
     operation on the packed keys instead of a division per axis."""
     if not is_power_of_two(stride) or stride > _BIAS:
-        raise ValueError(f"stride must be a power of two up to {_BIAS}, got {stride}")
+        raise InputError(f"stride must be a power of two up to {_BIAS}, got {stride}")
     field = ((1 << AXIS_BITS) - 1) & ~(stride - 1)
     batch = ((1 << BATCH_BITS) - 1) << (3 * AXIS_BITS)
     return batch | (field << (2 * AXIS_BITS)) | (field << AXIS_BITS) | field
@@ -119,9 +121,9 @@ class CoordinateSet:
         if _validate:
             check_coords(coords)
             if not isinstance(stride, int) or stride < 1:
-                raise ValueError(f"stride must be a positive int, got {stride!r}")
+                raise InputError(f"stride must be a positive int, got {stride!r}")
             if stride > 1 and bool((coords[:, 1:] % stride != 0).any()):
-                raise ValueError(f"coords at stride {stride} must be multiples of {stride}")
+                raise InputError(f"coords at stride {stride} must be multiples of {stride}")
         self.coords = coords.to(torch.int32).contiguous()
         self.stride = int(stride)
         if _keys_sorted is None:
@@ -129,7 +131,7 @@ class CoordinateSet:
             sorted_keys, perm = torch.sort(keys)
             if _validate and sorted_keys.numel() > 1:
                 if bool((sorted_keys[1:] == sorted_keys[:-1]).any()):
-                    raise ValueError("coords contain duplicate voxels; quantize the cloud first")
+                    raise InputError("coords contain duplicate voxels; quantize the cloud first")
         else:
             sorted_keys, perm = _keys_sorted
         self.sorted_keys = sorted_keys
@@ -138,7 +140,7 @@ class CoordinateSet:
         if batch_size is None:
             batch_size = n_batch
         elif batch_size < n_batch:
-            raise ValueError(f"batch_size={batch_size} but coords hold batch index {n_batch - 1}")
+            raise InputError(f"batch_size={batch_size} but coords hold batch index {n_batch - 1}")
         self.batch_size = int(batch_size)
         self._batch_index: torch.Tensor | None = None
         self._batch_counts: torch.Tensor | None = None

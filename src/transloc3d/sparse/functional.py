@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from transloc3d.errors import InputError
 from transloc3d.sparse.kernel_map import KernelMap, NeighborTable
 
 # Rough per-element costs (ns) on a 2-core AVX-512 CPU, from benchmarks/sparse_conv.py's
@@ -250,20 +251,20 @@ def sparse_conv(
     columns evaluation.
     """
     if method not in (None, "pairs", "columns"):
-        raise ValueError(f"method must be None, 'pairs' or 'columns', got {method!r}")
+        raise InputError(f"method must be None, 'pairs' or 'columns', got {method!r}")
     if x.dim() != 2 or x.shape[0] != kmap.n_in:
-        raise ValueError(f"features must have shape ({kmap.n_in}, C_in), got {tuple(x.shape)}")
+        raise InputError(f"features must have shape ({kmap.n_in}, C_in), got {tuple(x.shape)}")
     if weight.shape[1] != x.shape[1]:
-        raise ValueError(f"features have {x.shape[1]} channels, weight expects {weight.shape[1]}")
+        raise InputError(f"features have {x.shape[1]} channels, weight expects {weight.shape[1]}")
     if x.dtype != weight.dtype:
         raise TypeError(f"features are {x.dtype} but the weight is {weight.dtype}")
     if bias is not None and bias.shape != (weight.shape[2],):
-        raise ValueError(f"bias must have shape ({weight.shape[2]},), got {tuple(bias.shape)}")
+        raise InputError(f"bias must have shape ({weight.shape[2]},), got {tuple(bias.shape)}")
     if isinstance(kmap, NeighborTable):
         if method == "pairs":
-            raise ValueError("a NeighborTable runs the columns evaluation only")
+            raise InputError("a NeighborTable runs the columns evaluation only")
         if weight.shape[0] != kmap.kernel_volume:
-            raise ValueError(
+            raise InputError(
                 f"weight has {weight.shape[0]} kernel rows, the table {kmap.kernel_volume}"
             )
     elif not kmap.pairs and kmap.identity is not None and method is None:

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from transloc3d.errors import InputError
 from transloc3d.sparse.coords import (
     AXIS_BITS,
     COORD_BIAS,
@@ -154,9 +155,9 @@ class KernelMap:
         """A map whose group g has weight row ``weight_rows[g]`` and the next ``sizes[g]``
         entries of ``rows_in`` / ``rows_out`` (int64, one pair per position), in order."""
         if len(weight_rows) != len(sizes) or sum(sizes) != rows_in.numel():
-            raise ValueError("weight_rows and sizes must describe every pair of rows_in once")
+            raise InputError("weight_rows and sizes must describe every pair of rows_in once")
         if rows_out.shape != rows_in.shape:
-            raise ValueError("rows_in and rows_out must hold one entry per pair")
+            raise InputError("rows_in and rows_out must hold one entry per pair")
         ins, outs = torch.split(rows_in, sizes), torch.split(rows_out, sizes)
         kmap = cls(list(zip(weight_rows, ins, outs, strict=True)), n_in, n_out, identity, couples)
         # Empty groups are dropped: the kept ones still tile the flat tensors without gaps.
@@ -178,7 +179,7 @@ class KernelMap:
             if len(self.pairs) % 2 or any(
                 a[1].numel() != b[1].numel() for a, b in zip(self.pairs[::2], self.pairs[1::2])
             ):
-                raise ValueError("couples=True needs adjacent groups of equal size")
+                raise InputError("couples=True needs adjacent groups of equal size")
         # Members of a couple are empty together, so couples stay adjacent.
         self.pairs = [p for p in self.pairs if p[1].numel() > 0]
         self.max_group = max((p[1].numel() for p in self.pairs), default=0)
@@ -528,7 +529,7 @@ class _Grid:
     def for_kernel(self, k: int, dilation: int) -> _Grid:
         """These tables (shared) set up for look-ups of a k^3 kernel of ``dilation``."""
         if self.pad_of(k, dilation) > self.pad:
-            raise ValueError(f"a {k}^3 kernel of dilation {dilation} needs more grid padding")
+            raise InputError(f"a {k}^3 kernel of dilation {dilation} needs more grid padding")
         g = copy.copy(self)
         g.k, g.dilation, g.axis = k, dilation, kernel_axis_offsets(k)
         g.dz = self.dz0 + g.axis[0] * dilation

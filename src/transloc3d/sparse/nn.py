@@ -11,6 +11,7 @@ import math
 import torch
 from torch import nn
 
+from transloc3d.errors import InputError
 from transloc3d.sparse import kernel_map as km
 from transloc3d.sparse.functional import sparse_conv
 from transloc3d.sparse.tensor import SparseTensor
@@ -44,7 +45,7 @@ class SparseConv3d(nn.Module):
         super().__init__()
         for name, v in (("kernel_size", kernel_size), ("stride", stride), ("dilation", dilation)):
             if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
+                raise InputError(f"{name} must be a positive int, got {v!r}")
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.kernel_size = kernel_size
@@ -88,7 +89,7 @@ class SparseConv3d(nn.Module):
         if not isinstance(x, SparseTensor):
             raise TypeError(f"{type(self).__name__} expects a SparseTensor, got {type(x).__name__}")
         if x.num_channels != self.in_channels:
-            raise ValueError(
+            raise InputError(
                 f"{type(self).__name__}: input has {x.num_channels} channels, "
                 f"expected {self.in_channels}"
             )
@@ -128,7 +129,7 @@ class SparseConvTranspose3d(SparseConv3d):
 
     def __init__(self, in_channels, out_channels, kernel_size, stride=2, dilation=1, bias=False):
         if stride < 2:
-            raise ValueError("SparseConvTranspose3d needs stride >= 2")
+            raise InputError("SparseConvTranspose3d needs stride >= 2")
         super().__init__(in_channels, out_channels, kernel_size, stride, dilation, bias)
 
     def default_fan(self) -> int:
@@ -145,9 +146,9 @@ class SparseConvTranspose3d(SparseConv3d):
         self._check_input(x)
         fine = out_coords.cset if out_coords is not None else x.cset.parent
         if fine is None:
-            raise ValueError("no finer coordinate set known: pass out_coords")
+            raise InputError("no finer coordinate set known: pass out_coords")
         if fine.stride * self.stride != x.stride:
-            raise ValueError(
+            raise InputError(
                 f"output stride {fine.stride} x {self.stride} does not match "
                 f"input stride {x.stride}"
             )

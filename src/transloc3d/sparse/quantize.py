@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
+from transloc3d.errors import InputError
 from transloc3d.sparse.coords import (
     COORD_LIMIT,
     MAX_BATCH,
@@ -22,16 +23,16 @@ def _check_shape(points: torch.Tensor, name: str) -> None:
     if not points.is_floating_point():
         raise TypeError(f"{name} must be floating point (x, y, z), got {points.dtype}")
     if points.dim() != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (n, 3), got {tuple(points.shape)}")
+        raise InputError(f"{name} must have shape (n, 3), got {tuple(points.shape)}")
     if points.shape[0] == 0:
-        raise ValueError(f"{name} is empty: a cloud needs at least one point")
+        raise InputError(f"{name} is empty: a cloud needs at least one point")
 
 
 def _check_points(points: torch.Tensor, name: str) -> None:
     _check_shape(points, name)
     if not bool(torch.isfinite(points).all()):
         bad = int((~torch.isfinite(points)).any(1).sum())
-        raise ValueError(f"{name} has {bad} point(s) with NaN or infinite coordinates")
+        raise InputError(f"{name} has {bad} point(s) with NaN or infinite coordinates")
 
 
 def quantize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -51,7 +52,7 @@ def quantize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
 
 def _check_voxel_size(voxel_size: float) -> None:
     if not voxel_size > 0:
-        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+        raise InputError(f"voxel_size must be positive, got {voxel_size}")
 
 
 def _grid_of(points: torch.Tensor, voxel_size: float) -> torch.Tensor:
@@ -59,7 +60,7 @@ def _grid_of(points: torch.Tensor, voxel_size: float) -> torch.Tensor:
     grid = torch.floor(points / voxel_size)
     lim = float(grid.abs().max())
     if lim > COORD_LIMIT:
-        raise ValueError(
+        raise InputError(
             f"points reach {lim:.0f} voxels from the origin at voxel_size={voxel_size}, beyond "
             f"the hash range of {COORD_LIMIT}; use a larger voxel size or normalise the cloud"
         )
@@ -78,18 +79,18 @@ def collate(
     every point's voxel in the batched tensor. Voxels are ordered by (batch, x, y, z).
     """
     if len(clouds) == 0:
-        raise ValueError("collate needs at least one cloud")
+        raise InputError("collate needs at least one cloud")
     if len(clouds) > MAX_BATCH + 1:
-        raise ValueError(f"collate takes at most {MAX_BATCH + 1} clouds, got {len(clouds)}")
+        raise InputError(f"collate takes at most {MAX_BATCH + 1} clouds, got {len(clouds)}")
     if feats is not None and len(feats) != len(clouds):
-        raise ValueError(f"{len(clouds)} clouds but {len(feats)} feature tensors")
+        raise InputError(f"{len(clouds)} clouds but {len(feats)} feature tensors")
     _check_voxel_size(voxel_size)
     device = clouds[0].device
     for b, pts in enumerate(clouds):
         _named(b, _check_shape, pts, "points")
         if feats is not None and feats[b].shape[0] != pts.shape[0]:
             n_f = feats[b].shape[0]
-            raise ValueError(f"cloud {b}: {pts.shape[0]} points but {n_f} feature rows")
+            raise InputError(f"cloud {b}: {pts.shape[0]} points but {n_f} feature rows")
     # All clouds at once: one floor, one check and one unique instead of one per cloud (16
     # submaps: 3.6 instead of 8.3 ms). Batch is the keys' top field, so the sorted keys are
     # every cloud's own sorted voxels in batch order, as quantize gives them.
@@ -97,7 +98,7 @@ def collate(
     points = torch.cat([p.to(device=device, dtype=torch.float64) for p in clouds])
     try:
         if not bool(torch.isfinite(points).all()):
-            raise ValueError("non-finite points")
+            raise InputError("non-finite points")
         grid = _grid_of(points, voxel_size)
     except ValueError:
         for b, pts in enumerate(clouds):  # name the cloud, with quantize's own message

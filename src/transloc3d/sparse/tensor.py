@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from transloc3d.errors import InputError
 from transloc3d.sparse.coords import CoordinateSet
 
 #: Up to this many clouds, per-cloud scaling without autograd runs one product per cloud's rows
@@ -36,7 +37,7 @@ class SparseTensor:
         if not isinstance(feats, torch.Tensor):
             raise TypeError(f"feats must be a torch.Tensor, got {type(feats).__name__}")
         if feats.dim() != 2 or feats.shape[0] != len(cset):
-            raise ValueError(
+            raise InputError(
                 f"feats must have shape ({len(cset)}, C) to match the coordinates, "
                 f"got {tuple(feats.shape)}"
             )
@@ -183,11 +184,11 @@ class SparseTensor:
         origin = origin.to(torch.int64).to(xyz.device)
         u = torch.div(xyz - origin, s, rounding_mode="floor")
         if bool((u < 0).any()):
-            raise ValueError("origin lies above some voxel coordinates")
+            raise InputError("origin lies above some voxel coordinates")
         if shape is None:
             shape = tuple(int(v) + 1 for v in u.amax(0))
         elif any(int(u[:, a].max()) >= shape[a] for a in range(3)):
-            raise ValueError(f"voxels fall outside a dense grid of shape {shape}")
+            raise InputError(f"voxels fall outside a dense grid of shape {shape}")
         dense = self.feats.new_zeros(self.batch_size, self.num_channels, *shape)
         dense[self.batch_index, :, u[:, 0], u[:, 1], u[:, 2]] = self.feats
         return dense, origin
@@ -203,12 +204,12 @@ class SparseTensor:
         """Sparse tensor of the voxels of a dense (B, C, X, Y, Z) grid where ``mask`` (B, X, Y, Z)
         is true (default: any non-zero channel)."""
         if dense.dim() != 5:
-            raise ValueError(f"dense must be (B, C, X, Y, Z), got {tuple(dense.shape)}")
+            raise InputError(f"dense must be (B, C, X, Y, Z), got {tuple(dense.shape)}")
         if mask is None:
             mask = (dense != 0).any(1)
         idx = mask.nonzero()
         if idx.shape[0] == 0:
-            raise ValueError("the dense grid has no occupied voxel")
+            raise InputError("the dense grid has no occupied voxel")
         if origin is None:
             origin = torch.zeros(3, dtype=torch.int64)
         coords = idx.clone()

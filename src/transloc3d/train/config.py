@@ -3,7 +3,7 @@
 The defaults are the paper's baseline recipe (SPEC §3): batch-hard swap triplet loss (margin
 0.2) on positives < 10 m and negatives > 50 m, batches of anchor/positive pairs from 32 growing
 by 1.4x up to 256 while fewer than 70 % of the triplets are active, Adam at 2e-4 for 200 epochs
-with x0.1 at 80, 120 and 160, the augmentations of ``transloc3d.data.augment``.
+with x0.1 at 80, 120 and 160, the augmentations of ``transloc3d.train.augment``.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from pathlib import Path
 
 import yaml
 
+from transloc3d.errors import InputError, MissingFileError
 from transloc3d.models.config import ModelConfig, config_from_dict, load_config
 from transloc3d.utils.config import ConfigError, apply_overrides, from_mapping, to_mapping
 from transloc3d.utils.io import atomic_write_text
@@ -87,7 +88,7 @@ class ScheduleConfig:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """The training augmentations of SPEC §3 (see transloc3d.data.augment)."""
+    """The training augmentations of SPEC §3 (see transloc3d.train.augment)."""
 
     enabled: bool = True
     jitter_sigma: float = 0.001
@@ -205,10 +206,10 @@ class TrainConfig:
         ]
         for ok, message in checks:
             if not ok:
-                raise ValueError(message)
+                raise InputError(message)
         device = self.device
         if not (device == "cpu" or device == "cuda" or device.startswith("cuda:")):
-            raise ValueError(f"device must be cpu, cuda or cuda:N, got {device!r}")
+            raise InputError(f"device must be cpu, cuda or cuda:N, got {device!r}")
 
     @property
     def model_config(self) -> ModelConfig:
@@ -264,7 +265,7 @@ def load_train_config(
     path = Path(path)
     where = f"train config {path}"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: training config not found")
+        raise MissingFileError(f"{path}: training config not found")
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:

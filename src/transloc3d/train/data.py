@@ -16,8 +16,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from transloc3d.data.augment import BatchAugment, CloudAugment
-from transloc3d.data.benchmark import BIN_BYTES, read_bin
+from transloc3d.data.benchmark.files import BIN_BYTES, read_bin
+from transloc3d.errors import InputError
+from transloc3d.train.augment import BatchAugment, CloudAugment
 from transloc3d.train.sampler import shard
 
 #: Slot number of a batch's own generator (the rotation and flip), beyond any cloud's slot.
@@ -60,7 +61,7 @@ def check_submap_files(root: Path, files: list[str]) -> None:
             bad.append(f"{path}: {size} bytes, expected {BIN_BYTES} (4096 x 3 float64)")
     if bad:
         more = f"\n  ... and {len(bad) - 10} more" if len(bad) > 10 else ""
-        raise ValueError(
+        raise InputError(
             f"{len(bad)} training submap(s) unusable:\n  " + "\n  ".join(bad[:10]) + more
         )
 

@@ -13,6 +13,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from transloc3d.errors import InputError, MissingFileError
+
 #: The log's file name in a run folder (the trainer writes it; this module owns the format's
 #: reading, and importing it needs neither torch nor the models).
 LOG_FILE = "log.jsonl"
@@ -80,7 +82,7 @@ def read_run_log(run_dir: str | os.PathLike) -> RunLog:
     if path.is_dir() or path.suffix != ".jsonl":
         path = path / LOG_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no training log (is {path.parent} a run folder?)")
+        raise MissingFileError(f"{path}: no training log (is {path.parent} a run folder?)")
     log = RunLog(path=path)
     for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
         if not line.strip():
@@ -88,9 +90,9 @@ def read_run_log(run_dir: str | os.PathLike) -> RunLog:
         try:
             rec = json.loads(line)
         except json.JSONDecodeError as e:
-            raise ValueError(f"{path}:{number}: not a JSON line ({e.msg})") from None
+            raise InputError(f"{path}:{number}: not a JSON line ({e.msg})") from None
         if not isinstance(rec, dict):
-            raise ValueError(f"{path}:{number}: expected a JSON object, got {type(rec).__name__}")
+            raise InputError(f"{path}:{number}: expected a JSON object, got {type(rec).__name__}")
         kind = rec.get("type")
         if kind == "step":
             log.steps = max(log.steps, int(rec.get("step", 0)))
@@ -100,7 +102,7 @@ def read_run_log(run_dir: str | os.PathLike) -> RunLog:
             log.initial_validation = rec.get("validation")
         elif kind == "epoch":
             if not isinstance(rec.get("epoch"), int):
-                raise ValueError(f"{path}:{number}: epoch line without an integer 'epoch'")
+                raise InputError(f"{path}:{number}: epoch line without an integer 'epoch'")
             log.epochs.append(
                 EpochEntry(
                     epoch=rec["epoch"],

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from transloc3d.errors import InputError
 from transloc3d.train.miner import MINERS, Triplets
 
 
@@ -86,4 +87,4 @@ def build_loss(loss_cfg, miner_cfg):
     """The loss of a training config's ``loss`` and ``miner`` sections."""
     if loss_cfg.name == "triplet":
         return TripletMarginLoss(loss_cfg.margin, loss_cfg.swap, miner_cfg.name)
-    raise ValueError(f"unknown loss {loss_cfg.name!r} (known: {', '.join(LOSSES)})")
+    raise InputError(f"unknown loss {loss_cfg.name!r} (known: {', '.join(LOSSES)})")

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
+from transloc3d.errors import InputError
+
 
 @dataclass
 class Triplets:
@@ -43,7 +45,7 @@ class BatchHardMiner:
         with torch.no_grad():
             b = embeddings.shape[0]
             if positive_mask.shape != (b, b) or negative_mask.shape != (b, b):
-                raise ValueError(
+                raise InputError(
                     f"masks must be ({b}, {b}), got {tuple(positive_mask.shape)} and "
                     f"{tuple(negative_mask.shape)}"
                 )

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from transloc3d.errors import InputError
+
 
 def next_batch_size(batch_size: int, rate: float, limit: int) -> int:
     """The batch size after an expansion: ``min(round(rate * batch_size), limit)``."""
@@ -49,10 +51,10 @@ class PairBatchSampler:
 
     def __post_init__(self):
         if self.batch_size < 2:
-            raise ValueError(f"batch_size must be at least 2, got {self.batch_size}")
+            raise InputError(f"batch_size must be at least 2, got {self.batch_size}")
         self.anchors = np.array([i for i, p in enumerate(self.positives) if len(p)], np.int64)
         if len(self.anchors) == 0:
-            raise ValueError(
+            raise InputError(
                 "no submap has a positive: the training set cannot make a single "
                 "anchor/positive pair (check the positive radius and the runs)"
             )

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from transloc3d.errors import InputError, MissingFileError
 from transloc3d.models import build_model
 from transloc3d.models.checkpoint import (
     CheckpointError,
@@ -148,7 +149,7 @@ class Trainer:
         name = self.cfg.device
         if name.startswith("cuda"):
             if not torch.cuda.is_available():
-                raise ValueError(f"device {name!r}: CUDA is not available on this machine")
+                raise InputError(f"device {name!r}: CUDA is not available on this machine")
             if name == "cuda" and self.dist.enabled:
                 name = f"cuda:{self.dist.local_rank}"
             dev = torch.device(name)
@@ -159,20 +160,20 @@ class Trainer:
     def _check_run_dir(self, resume: bool) -> None:
         if resume:
             if not (self.out / "last.pt").is_file():
-                raise FileNotFoundError(f"{self.out}: nothing to resume (no last.pt)")
+                raise MissingFileError(f"{self.out}: nothing to resume (no last.pt)")
         elif (self.out / "last.pt").exists():
-            raise ValueError(
+            raise InputError(
                 f"{self.out}: already holds a run (last.pt); use --resume {self.out} to continue "
                 "it or another --out"
             )
 
     def _load_data(self) -> None:
-        from transloc3d.data.protocol import build_training_tuples, build_validation_sets
+        from transloc3d.data.benchmark.protocol import build_training_tuples, build_validation_sets
 
         cfg = self.cfg.data
         root = Path(cfg.root)
         if not root.is_dir():
-            raise FileNotFoundError(f"dataset root {root} not found (data.root / --root)")
+            raise MissingFileError(f"dataset root {root} not found (data.root / --root)")
         self.root = root
         cache = cfg.cache_dir or None
         validate = self.cfg.validation.every_epochs > 0
@@ -201,7 +202,7 @@ class Trainer:
             self.tuples.positives, self.cfg.sampler.batch_size, self.cfg.seed
         )
         if not self.sampler.epoch_batches(0):
-            raise ValueError(
+            raise InputError(
                 f"{root}: the {len(self.tuples)} training submaps of setting {cfg.setting!r} "
                 f"make no batch of {self.cfg.sampler.batch_size} clouds (lower "
                 "sampler.batch_size)"
@@ -243,7 +244,7 @@ class Trainer:
         self.loss_fn = build_loss(cfg.loss, cfg.miner)
         self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
         if self.amp_dtype is not None and self.device.type != "cuda":
-            raise ValueError(f"amp={cfg.amp!r} needs a CUDA device (device is {cfg.device!r})")
+            raise InputError(f"amp={cfg.amp!r} needs a CUDA device (device is {cfg.device!r})")
         self.scaler = torch.amp.GradScaler(
             "cuda", enabled=self.amp_dtype is torch.float16 and self.device.type == "cuda"
         )
@@ -547,7 +548,7 @@ class Trainer:
                 self.sampler.batch_size = st.batch_size
                 batches = self.sampler.epoch_batches(st.epoch)
                 if not batches:
-                    raise ValueError(
+                    raise InputError(
                         f"epoch {st.epoch}: {len(self.tuples)} training submaps make no batch of "
                         f"{st.batch_size} clouds (lower sampler.batch_size)"
                     )

@@ -16,8 +16,10 @@ from typing import Any
 
 import yaml
 
+from transloc3d.errors import InputError
 
-class ConfigError(ValueError):
+
+class ConfigError(InputError):
     """An invalid config: the message names the key and where it came from."""
 
 

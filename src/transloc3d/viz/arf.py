@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from transloc3d.errors import InputError, MissingFileError
 from transloc3d.viz.figure import new_figure, save_png
 
 #: One colour per branch (up to 6), from small to large receptive field: matplotlib's tab10,
@@ -42,13 +43,13 @@ def check_arf_model(model) -> None:
     config = getattr(model, "config", None)
     name = getattr(config, "name", type(model).__name__)
     if name != "transloc3d" or not hasattr(model, "arf"):
-        raise ValueError(
+        raise InputError(
             f"model {name!r} has no ARF module: branch weights exist only in TransLoc3D"
         )
     if model.arf is None:
-        raise ValueError("this TransLoc3D has no ARF module (arf: false in its config)")
+        raise InputError("this TransLoc3D has no ARF module (arf: false in its config)")
     if model.arf.phi is None:
-        raise ValueError(
+        raise InputError(
             "this TransLoc3D's ARF has no point-wise branch weights (reweighting: false in its "
             "config: the branches are concatenated and fused by a 1³ convolution)"
         )
@@ -59,7 +60,7 @@ def dominant_branch(weights: torch.Tensor | np.ndarray) -> np.ndarray:
     weights; ties go to the lower index."""
     w = torch.as_tensor(weights)
     if w.dim() != 3 or w.shape[1] < 1 or w.shape[2] < 1:
-        raise ValueError(f"ARF weights must be (N, branches, C), got {tuple(w.shape)}")
+        raise InputError(f"ARF weights must be (N, branches, C), got {tuple(w.shape)}")
     # numpy's argmax documents the first maximum on ties (torch's documents no rule).
     return np.argmax(w.detach().cpu().double().mean(2).numpy(), axis=1).astype(np.int64)
 
@@ -68,9 +69,9 @@ def branch_shares(dominant: np.ndarray, branches: int) -> np.ndarray:
     """(branches,) share of the voxels each branch dominates (sums to 1)."""
     d = np.asarray(dominant)
     if d.size == 0:
-        raise ValueError("no voxels: the share of each branch is undefined")
+        raise InputError("no voxels: the share of each branch is undefined")
     if d.min() < 0 or d.max() >= branches:
-        raise ValueError(
+        raise InputError(
             f"branch indices must lie in [0, {branches - 1}], got {d.min()}..{d.max()}"
         )
     return np.bincount(d, minlength=branches) / d.size
@@ -104,10 +105,10 @@ def arf_maps(
     check_arf_model(model)
     clouds = [torch.as_tensor(np.asarray(c)) for c in clouds]
     if not clouds:
-        raise ValueError("arf_maps needs at least one cloud")
+        raise InputError("arf_maps needs at least one cloud")
     labels = list(labels) if labels is not None else [f"cloud {i}" for i in range(len(clouds))]
     if len(labels) != len(clouds):
-        raise ValueError(f"{len(clouds)} clouds but {len(labels)} labels")
+        raise InputError(f"{len(clouds)} clouds but {len(labels)} labels")
     names = branch_names(model.config)
     voxel = model.config.voxel_size
     was_training = model.training
@@ -142,10 +143,10 @@ def draw_arf(maps: Sequence[ArfMap], path: str | os.PathLike, title: str | None 
     branch, and a bar chart of each branch's share; returns the PNG path written."""
     maps = list(maps)
     if not maps:
-        raise ValueError("draw_arf needs at least one ArfMap")
+        raise InputError("draw_arf needs at least one ArfMap")
     names = maps[0].branch_names
     if any(m.branch_names != names for m in maps):
-        raise ValueError("all clouds must come from the same ARF (same branches)")
+        raise InputError("all clouds must come from the same ARF (same branches)")
     b = len(names)
     colours = [BRANCH_COLOURS[i % len(BRANCH_COLOURS)] for i in range(b)]
     rows = len(maps)
@@ -227,14 +228,14 @@ def draw_arf(maps: Sequence[ArfMap], path: str | os.PathLike, title: str | None 
 
 def pick_test_queries(root, dataset: str, count: int, seed: int = 0) -> list[str]:
     """``count`` query files of test set ``dataset``, drawn over all its runs (seeded)."""
-    from transloc3d.data.protocol import build_test_sets
+    from transloc3d.data.benchmark.protocol import build_test_sets
 
     if count < 1:
-        raise ValueError(f"--queries must be positive, got {count}")
+        raise InputError(f"--queries must be positive, got {count}")
     sets = build_test_sets(root, dataset)
     files = [f for r in range(len(sets.run_names)) for f in sets.query_files(r)]
     if not files:
-        raise ValueError(f"test set {dataset!r} under {root} has no queries")
+        raise InputError(f"test set {dataset!r} under {root} has no queries")
     picks = np.random.default_rng(seed).choice(
         len(files), size=min(count, len(files)), replace=False
     )
@@ -253,15 +254,15 @@ def show_arf(
 ) -> Path:
     """The ARF picture of a checkpoint, for the given .bin ``files`` or for ``queries`` seeded
     queries of test set ``dataset`` under ``root``."""
-    from transloc3d.data.benchmark import read_bin
+    from transloc3d.data.benchmark.files import read_bin
     from transloc3d.models.checkpoint import load_model
     from transloc3d.viz.figure import check_png_path
 
     check_png_path(out)
     if bool(files) == (root is not None):
-        raise ValueError("give either .bin files or a benchmark root and dataset, not both")
+        raise InputError("give either .bin files or a benchmark root and dataset, not both")
     if root is not None and not dataset:
-        raise ValueError("a benchmark root needs a dataset (test set) name")
+        raise InputError("a benchmark root needs a dataset (test set) name")
     model = load_model(checkpoint, device)
     check_arf_model(model)
     if root is not None:
@@ -272,7 +273,7 @@ def show_arf(
         paths = [Path(f) for f in files]
         for p in paths:
             if not p.is_file():
-                raise FileNotFoundError(f"{p}: point cloud not found")
+                raise MissingFileError(f"{p}: point cloud not found")
         labels = [p.name for p in paths]
     clouds = [read_bin(p) for p in paths]
     maps = arf_maps(model, clouds, labels)

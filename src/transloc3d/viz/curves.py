@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from transloc3d.errors import InputError
 from transloc3d.viz.figure import check_labels, line_style, new_figure, save_png
 
 FIGSIZE = (7.0, 5.0)
@@ -20,11 +21,11 @@ FIGSIZE = (7.0, 5.0)
 def _as_curve(values, label: str, name: str, low: float, high: float) -> np.ndarray:
     arr = np.asarray(values, dtype=float)
     if arr.ndim != 1 or arr.size == 0:
-        raise ValueError(f"{label!r}: {name} must be a non-empty 1-D array, got shape {arr.shape}")
+        raise InputError(f"{label!r}: {name} must be a non-empty 1-D array, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{label!r}: {name} has non-finite values")
+        raise InputError(f"{label!r}: {name} has non-finite values")
     if arr.min() < low or arr.max() > high:
-        raise ValueError(
+        raise InputError(
             f"{label!r}: {name} must lie in [{low:g}, {high:g}], got [{arr.min():g}, {arr.max():g}]"
         )
     return arr
@@ -44,7 +45,7 @@ def plot_recall_curves(
         arr = _as_curve(values, label, "Recall@N", 0.0, 100.0)
         if np.any(np.diff(arr) < -1e-9):
             n = int(np.argmax(np.diff(arr) < -1e-9)) + 1
-            raise ValueError(
+            raise InputError(
                 f"{label!r}: Recall@N must not decrease with N, but Recall@{n} = {arr[n - 1]:g} "
                 f"> Recall@{n + 1} = {arr[n]:g} (shares in [0, 1] instead of percent?)"
             )
@@ -94,7 +95,7 @@ def f1_max_point(recall, precision) -> dict:
     r = np.asarray(recall, dtype=float)
     p = np.asarray(precision, dtype=float)
     if r.shape != p.shape or r.ndim != 1 or r.size == 0:
-        raise ValueError(f"recall {r.shape} and precision {p.shape} must be equal 1-D shapes")
+        raise InputError(f"recall {r.shape} and precision {p.shape} must be equal 1-D shapes")
     denom = p + r
     f1 = np.divide(2 * p * r, denom, out=np.zeros_like(denom), where=denom > 0)
     i = int(np.argmax(f1))
@@ -117,22 +118,22 @@ def plot_precision_recall(
     checked = {}
     for label, pair in curves.items():
         if not isinstance(pair, (tuple, list)) or len(pair) != 2:
-            raise ValueError(f"{label!r}: expected a (recall, precision) pair of arrays")
+            raise InputError(f"{label!r}: expected a (recall, precision) pair of arrays")
         r = _as_curve(pair[0], label, "recall", 0.0, 1.0)
         p = _as_curve(pair[1], label, "precision", 0.0, 1.0)
         if r.shape != p.shape:
-            raise ValueError(f"{label!r}: recall has {r.size} values but precision has {p.size}")
+            raise InputError(f"{label!r}: recall has {r.size} values but precision has {p.size}")
         checked[label] = (r, p)
     marks = dict(marks or {})
     for label, mark in marks.items():
         if label not in checked:
-            raise ValueError(f"marks: {label!r} is not one of the curves {sorted(checked)}")
+            raise InputError(f"marks: {label!r} is not one of the curves {sorted(checked)}")
         if not isinstance(mark, dict) or "recall" not in mark or "precision" not in mark:
-            raise ValueError(f"marks[{label!r}]: expected a dict with 'recall' and 'precision'")
+            raise InputError(f"marks[{label!r}]: expected a dict with 'recall' and 'precision'")
         for key in ("recall", "precision"):
             v = mark[key]
             if not np.isfinite(v) or not 0.0 <= v <= 1.0:
-                raise ValueError(f"marks[{label!r}][{key!r}] = {v!r} is not in [0, 1]")
+                raise InputError(f"marks[{label!r}][{key!r}] = {v!r} is not in [0, 1]")
 
     fig = new_figure(*FIGSIZE)
     ax = fig.add_subplot()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from transloc3d.errors import InputError
 from transloc3d.utils.io import atomic_path
 
 #: Pixels per inch of every PNG this package writes.
@@ -28,23 +29,23 @@ def line_style(i: int) -> dict:
 def check_labels(curves: dict, what: str) -> None:
     """Refuse anything but a non-empty dict keyed by non-empty strings (the lines' labels)."""
     if not isinstance(curves, dict) or not curves:
-        raise ValueError(f"{what}: expected a non-empty dict of label -> curve")
+        raise InputError(f"{what}: expected a non-empty dict of label -> curve")
     for label in curves:
         if not isinstance(label, str) or not label.strip():
-            raise ValueError(f"{what}: labels must be non-empty strings, got {label!r}")
+            raise InputError(f"{what}: labels must be non-empty strings, got {label!r}")
 
 
 def check_png_path(path: str | os.PathLike) -> Path:
     """``path`` as a Path, refused unless it names a .png file that could be written."""
     out = Path(path)
     if out.suffix.lower() != ".png":
-        raise ValueError(f"output {out}: expected a .png file name")
+        raise InputError(f"output {out}: expected a .png file name")
     if out.is_dir():
-        raise ValueError(f"output {out}: is a folder, expected a .png file name")
+        raise InputError(f"output {out}: is a folder, expected a .png file name")
     for parent in out.parents:
         if parent.exists():
             if not parent.is_dir():
-                raise ValueError(f"output {out}: {parent} is a file, not a folder")
+                raise InputError(f"output {out}: {parent} is a file, not a folder")
             break
     return out
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from transloc3d.errors import InputError
 from transloc3d.viz.figure import new_figure, save_png
 
 #: Frame colours: a retrieval that is / is not a true neighbour, and the query itself.
@@ -26,9 +27,9 @@ def retrieval_correct(top: np.ndarray, true_neighbours: Sequence[np.ndarray]) ->
     """(q, k) booleans: is ``top[i, j]`` (a database index) among ``true_neighbours[i]``?"""
     top = np.asarray(top)
     if top.ndim != 2:
-        raise ValueError(f"top must be (queries, k) database indices, got shape {top.shape}")
+        raise InputError(f"top must be (queries, k) database indices, got shape {top.shape}")
     if len(true_neighbours) != len(top):
-        raise ValueError(f"{len(top)} queries but {len(true_neighbours)} neighbour lists")
+        raise InputError(f"{len(top)} queries but {len(true_neighbours)} neighbour lists")
     return np.stack(
         [np.isin(row, np.asarray(t, dtype=np.int64)) for row, t in zip(top, true_neighbours)]
     ).reshape(top.shape)
@@ -69,29 +70,29 @@ def resolve_pair(sets, pair: Sequence[str] | None) -> tuple[int, int]:
     names = list(sets.run_names)
     if pair is not None:
         if len(pair) != 2:
-            raise ValueError(f"--pair needs DB_RUN QUERY_RUN, got {list(pair)}")
+            raise InputError(f"--pair needs DB_RUN QUERY_RUN, got {list(pair)}")
         missing = [p for p in pair if p not in names]
         if missing:
-            raise ValueError(f"run(s) {missing} not in test set {sets.name!r} (runs: {names})")
+            raise InputError(f"run(s) {missing} not in test set {sets.name!r} (runs: {names})")
         d, q = names.index(pair[0]), names.index(pair[1])
         if d == q:
-            raise ValueError(f"--pair: database and query runs must differ, got {pair[0]!r} twice")
+            raise InputError(f"--pair: database and query runs must differ, got {pair[0]!r} twice")
         return d, q
     for d, q in sets.pairs():
         if any(len(t) for t in sets.neighbours[(q, d)]):
             return d, q
-    raise ValueError(f"test set {sets.name!r}: no query has a true neighbour in any database")
+    raise InputError(f"test set {sets.name!r}: no query has a true neighbour in any database")
 
 
 def pick_queries(sets, db_run: int, query_run: int, count: int, seed: int = 0) -> np.ndarray:
     """``count`` ranks among the queries of ``query_run`` that have a true neighbour in the
     database of ``db_run``, drawn without replacement (seeded) and sorted."""
     if count < 1:
-        raise ValueError(f"--queries must be positive, got {count}")
+        raise InputError(f"--queries must be positive, got {count}")
     lists = sets.neighbours[(query_run, db_run)]
     valid = np.array([k for k, t in enumerate(lists) if len(t)], dtype=np.int64)
     if valid.size == 0:
-        raise ValueError(
+        raise InputError(
             f"test set {sets.name!r}: no query of run {sets.run_names[query_run]!r} has a true "
             f"neighbour in the database of run {sets.run_names[db_run]!r}"
         )
@@ -115,7 +116,7 @@ def find_retrievals(
     from transloc3d.eval.metrics import nearest_neighbours
 
     if top < 1:
-        raise ValueError(f"top must be positive, got {top}")
+        raise InputError(f"top must be positive, got {top}")
     db_files = sets.db_files[db_run]
     q_rows = np.asarray(sets.query_indices[query_run])[np.asarray(query_ranks, dtype=np.int64)]
     q_files = [sets.db_files[query_run][i] for i in q_rows]
@@ -180,11 +181,11 @@ def draw_retrievals(
     retrieval framed green if it is a true neighbour and red otherwise; returns the PNG path."""
     from matplotlib.lines import Line2D
 
-    from transloc3d.data.benchmark import read_bin
+    from transloc3d.data.benchmark.files import read_bin
 
     results = list(results)
     if not results or not all(r.retrieved for r in results):
-        raise ValueError("draw_retrievals needs at least one query, each with a retrieval")
+        raise InputError("draw_retrievals needs at least one query, each with a retrieval")
     k = max(len(r.retrieved) for r in results)
     root = Path(root)
     fig = new_figure(2.5 * (k + 1) + 0.3, 3.3 * len(results) + 0.9)
@@ -243,13 +244,13 @@ def show_retrievals(
 ) -> Path:
     """The retrieval picture of a checkpoint on test set ``dataset`` under ``root``: ``queries``
     seeded queries of one (database run, query run) pair and their ``top`` retrievals."""
-    from transloc3d.data.protocol import build_test_sets
+    from transloc3d.data.benchmark.protocol import build_test_sets
     from transloc3d.models.checkpoint import load_model
     from transloc3d.viz.figure import check_png_path
 
     check_png_path(out)  # before minutes of descriptors
     if queries < 1 or top < 1:
-        raise ValueError(f"--queries and --top must be positive, got {queries} and {top}")
+        raise InputError(f"--queries and --top must be positive, got {queries} and {top}")
     model = load_model(checkpoint, device)
     sets = build_test_sets(root, dataset)
     d, q = resolve_pair(sets, pair)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from transloc3d.errors import InputError
 from transloc3d.train.log import RunLog
 from transloc3d.viz.figure import check_labels, line_style, new_figure, save_png
 
@@ -45,10 +46,10 @@ def plot_training_curves(
     """
     check_labels(runs, "training curves")
     if metric not in METRICS:
-        raise ValueError(f"metric {metric!r}: expected one of {', '.join(METRICS)}")
+        raise InputError(f"metric {metric!r}: expected one of {', '.join(METRICS)}")
     for label, log in runs.items():
         if not log.epochs:
-            raise ValueError(f"{label!r}: {log.path} has no finished epoch yet")
+            raise InputError(f"{label!r}: {log.path} has no finished epoch yet")
 
     fig = new_figure(*FIGSIZE)
     loss_ax, val_ax = fig.subplots(1, 2)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from transloc3d.data.synth.geometry import box_planes, gable_planes
+from transloc3d.errors import InputError
 
 FRONT = 8.0  # street centreline to the building frontage line, metres
 LANE = 1.8  # lane centre offset from the street centreline
@@ -129,7 +130,7 @@ def _random_route(cfg: CityConfig, rng: np.random.Generator) -> np.ndarray:
             path.append(steps[int(rng.integers(len(steps)))])
         if len(path) == cfg.route_edges + 1:
             return np.array(path, dtype=np.float64) * cfg.pitch
-    raise ValueError(
+    raise InputError(
         f"no route of {cfg.route_edges} streets fits a {cfg.blocks_x} x {cfg.blocks_y} grid"
     )
 

@@ -21,16 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from transloc3d.data.benchmark import (
-    OXFORD_LAYOUT,
-    PROTOCOL_FILE,
-    DatasetLayout,
-    write_bin,
-    write_locations_csv,
-)
-from transloc3d.data.protocol import ALL_BUT_LAST, Region, write_protocol_file
+from transloc3d.data.benchmark.files import write_bin, write_locations_csv
+from transloc3d.data.benchmark.layout import OXFORD_LAYOUT, PROTOCOL_FILE, DatasetLayout
+from transloc3d.data.benchmark.protocol import ALL_BUT_LAST, Region, write_protocol_file
 from transloc3d.data.synth.city import LANE, CityConfig, build_city, densify_route, run_world
 from transloc3d.data.synth.sensor import Scene, SensorConfig, cast_chunk
+from transloc3d.errors import InputError, MissingFileError
 from transloc3d.utils.io import atomic_dir, atomic_write_text
 
 SYNTH_VERSION = "1"
@@ -98,7 +94,7 @@ def preset_config(preset: str, seed: int = 0, sensor: str | None = None) -> Synt
             region_half_width=60.0,
         )
     else:
-        raise ValueError(f"unknown preset {preset!r} (mini, small, full)")
+        raise InputError(f"unknown preset {preset!r} (mini, small, full)")
     cfg.seed = seed
     if sensor:
         cfg.sensor = replace(
@@ -163,7 +159,7 @@ def fit_exact(points: np.ndarray, n: int, rng) -> tuple[np.ndarray, bool]:
     random n of those; with fewer, every point plus random repeats (padded=True)."""
     m = len(points)
     if m == 0:
-        raise ValueError("a submap has no points left after cropping and ground removal")
+        raise InputError("a submap has no points left after cropping and ground removal")
     if m <= n:
         extra = rng.choice(m, n - m, replace=True)
         return points[np.concatenate([np.arange(m), extra])], m < n
@@ -365,11 +361,11 @@ def _progress(it, total: int, show: bool) -> list[RunStats]:
 
 def load_synth_config(dataset_dir: str | os.PathLike) -> SynthConfig:
     """The config a synthetic dataset was generated with (from its synth.json)."""
-    from transloc3d.data.benchmark import read_json
+    from transloc3d.data.benchmark.layout import read_json
 
     path = Path(dataset_dir) / "synth.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: not a synthetic dataset (no synth.json)")
+        raise MissingFileError(f"{path}: not a synthetic dataset (no synth.json)")
     d = read_json(path)["config"]
     sensor = d.pop("sensor")
     sensor["elevation_deg"] = tuple(sensor["elevation_deg"])

@@ -18,6 +18,7 @@ import numpy as np
 from transloc3d.data.synth.city import build_city, densify_route, run_world
 from transloc3d.data.synth.generate import make_trajectory, preset_config
 from transloc3d.data.synth.sensor import Scene, SensorConfig, cast_chunk
+from transloc3d.errors import InputError
 from transloc3d.utils.io import atomic_dir
 
 RECORDING_FILE = "recording.json"
@@ -47,12 +48,12 @@ class RecordingConfig:
 
     def __post_init__(self) -> None:
         if self.laps < 1 or not self.scan_spacing > 0 or not self.speed > 0:
-            raise ValueError(
+            raise InputError(
                 f"recording: laps ({self.laps}) >= 1, scan_spacing ({self.scan_spacing}) and "
                 f"speed ({self.speed}) > 0 needed"
             )
         if self.sensor.kind != "rotating":
-            raise ValueError("recording: a scan of one sweep needs a rotating sensor")
+            raise InputError("recording: a scan of one sweep needs a rotating sensor")
 
 
 @dataclass

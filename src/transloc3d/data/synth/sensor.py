@@ -10,6 +10,7 @@ import numpy as np
 
 from transloc3d.data.synth import geometry as G
 from transloc3d.data.synth.city import Primitives
+from transloc3d.errors import InputError
 
 
 @dataclass
@@ -80,7 +81,7 @@ def scan_directions(cfg: SensorConfig, heading: np.ndarray) -> np.ndarray:
             ],
             -1,
         )
-    raise ValueError(f"sensor kind must be 'pushbroom' or 'rotating', got {cfg.kind!r}")
+    raise InputError(f"sensor kind must be 'pushbroom' or 'rotating', got {cfg.kind!r}")
 
 
 def _near(xy, r, vel, t_mid, span, pos, fwd, cfg: SensorConfig) -> np.ndarray:

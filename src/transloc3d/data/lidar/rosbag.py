@@ -1,0 +1,220 @@
+"""ROS 1 (.bag) and ROS 2 (folder with metadata.yaml) recordings through ``rosbags``, which reads
+both without a ROS install: sensor_msgs/PointCloud2 scans and odometry poses
+(nav_msgs/Odometry, geometry_msgs/PoseStamped or PoseWithCovarianceStamped).
+
+Scans are read twice: once for their header stamps (to match them to poses and cut windows), then
+one at a time as the windows need them, so a long recording never sits in memory.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from transloc3d.data.lidar.formats import keep_returns, quaternion_poses
+from transloc3d.errors import InputError, MissingFileError
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+POSE_TYPES = (
+    "nav_msgs/msg/Odometry",
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+)
+# sensor_msgs/PointField datatype codes.
+_FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def pointcloud2_xyz(msg, where: str) -> np.ndarray:
+    """x, y, z of a PointCloud2 message as (n, 3) float64, read at their fields' offsets and types
+    (any point_step, row padding, either byte order); NaN and (0, 0, 0) no-return points dropped
+    (``EmptyScanError`` naming ``where`` when nothing is left)."""
+    fields = {f.name: f for f in msg.fields}
+    missing = [a for a in "xyz" if a not in fields]
+    if missing:
+        raise InputError(
+            f"{where}: PointCloud2 lacks field(s) {', '.join(missing)} (has {', '.join(fields)})"
+        )
+    step, width, height, row_step = msg.point_step, msg.width, msg.height, msg.row_step
+    order = ">" if msg.is_bigendian else "<"
+    formats = []
+    for a in "xyz":
+        f = fields[a]
+        code = _FIELD_TYPES.get(f.datatype)
+        if code is None:
+            raise InputError(f"{where}: PointCloud2 field {a} has unknown datatype {f.datatype}")
+        if f.offset + np.dtype(code).itemsize > step:
+            raise InputError(f"{where}: field {a} at offset {f.offset} overruns point_step {step}")
+        formats.append(order + code)
+    n = width * height
+    if n == 0:
+        return keep_returns(np.zeros((0, 3)), where)  # raises EmptyScanError, naming the scan
+    if row_step < width * step:
+        raise InputError(f"{where}: row_step {row_step} < width {width} x point_step {step}")
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    need = (height - 1) * row_step + width * step
+    if len(data) < need:
+        raise InputError(f"{where}: PointCloud2 data has {len(data)} bytes, {need} needed")
+    if row_step != width * step:  # padded rows: keep each row's points only
+        rows = [data[r * row_step : r * row_step + width * step] for r in range(height)]
+        data = np.concatenate(rows)
+    dtype = np.dtype(
+        {
+            "names": list("xyz"),
+            "formats": formats,
+            "offsets": [fields[a].offset for a in "xyz"],
+            "itemsize": step,
+        }
+    )
+    rec = np.ascontiguousarray(data[: n * step]).view(dtype)
+    return keep_returns(np.stack([rec[a] for a in "xyz"], 1).astype(np.float64), where)
+
+
+def _stamp_ns(msg) -> int:
+    return int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
+
+
+def _open(path: Path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    if not path.exists():
+        raise MissingFileError(f"{path}: bag not found")
+    # Bags written by older ROS 2 releases carry no message definitions; these are the standard.
+    reader = AnyReader([path], default_typestore=get_typestore(Stores.LATEST))
+    try:
+        reader.open()
+    except Exception as exc:  # rosbags' errors (AnyReaderError, ReaderError) are no ValueErrors
+        raise InputError(f"{path}: cannot open bag: {exc}") from exc
+    return reader
+
+
+def _deserialize(reader, conn, raw, path: Path):
+    try:
+        return reader.deserialize(raw, conn.msgtype)
+    except Exception as exc:  # a corrupt message: say which bag and topic
+        raise InputError(f"{path}: cannot decode a {conn.msgtype} on {conn.topic}: {exc}") from exc
+
+
+def _connections(reader, path: Path, topic: str, types: tuple[str, ...]):
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:
+        have = sorted({f"{c.topic} ({c.msgtype})" for c in reader.connections})
+        raise InputError(f"{path}: no topic {topic!r}; the bag has {', '.join(have) or 'none'}")
+    wrong = sorted({c.msgtype for c in conns if c.msgtype not in types})
+    if wrong:
+        raise InputError(f"{path}: topic {topic} is {', '.join(wrong)}, not {' or '.join(types)}")
+    return conns
+
+
+def read_bag_poses(path: str | os.PathLike, topic: str) -> tuple[np.ndarray, np.ndarray, str, str]:
+    """Poses on ``topic``: times (ns, header stamps), (N, 4, 4) poses, the frame they are given in
+    (header.frame_id) and the frame they place (child_frame_id for Odometry, else '')."""
+    path = Path(path)
+    reader = _open(path)
+    try:
+        conns = _connections(reader, path, topic, POSE_TYPES)
+        times, xyz, quat, frames, children = [], [], [], set(), set()
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = _deserialize(reader, conn, raw, path)
+            pose = msg.pose if conn.msgtype.endswith("/PoseStamped") else msg.pose.pose
+            times.append(_stamp_ns(msg))
+            xyz.append((pose.position.x, pose.position.y, pose.position.z))
+            q = pose.orientation
+            quat.append((q.x, q.y, q.z, q.w))
+            frames.add(msg.header.frame_id)
+            children.add(getattr(msg, "child_frame_id", ""))
+    finally:
+        reader.close()
+    if not times:
+        raise InputError(f"{path}: no messages on {topic}")
+    xyz, quat = np.array(xyz, dtype=np.float64), np.array(quat, dtype=np.float64)
+    bad = ~(np.isfinite(xyz).all(1) & np.isfinite(quat).all(1) & (np.abs(quat).sum(1) > 0))
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise InputError(
+            f"{path}: {int(bad.sum())} poses on {topic} are non-finite or have a zero quaternion "
+            f"(first at stamp {times[k]} ns)"
+        )
+    if len(children) > 1 or len(frames) > 1:
+        raise InputError(f"{path}: poses on {topic} change frames ({frames} -> {children})")
+    return np.array(times, np.int64), quaternion_poses(xyz, quat), frames.pop(), children.pop()
+
+
+@dataclass
+class BagScans:
+    """The PointCloud2 scans of one topic, sorted by header stamp; ``read(i)`` decodes scan i."""
+
+    path: Path
+    topic: str
+    times_ns: np.ndarray  # header stamps, increasing
+    frame_id: str
+
+    def __post_init__(self) -> None:
+        self._reader = None
+        self._iter = None
+        self._next = 0  # bag position of the message self._iter yields next
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, topic: str) -> BagScans:
+        """Read the header stamps of every scan on ``topic`` (the points are read later)."""
+        path = Path(path)
+        reader = _open(path)
+        try:
+            conns = _connections(reader, path, topic, (POINTCLOUD2,))
+            stamps, bag_times, frames = [], [], set()
+            for conn, t, raw in reader.messages(connections=conns):
+                msg = _deserialize(reader, conn, raw, path)
+                stamps.append(_stamp_ns(msg))
+                bag_times.append(t)
+                frames.add(msg.header.frame_id)
+        except BaseException:
+            reader.close()
+            raise
+        if not stamps:
+            reader.close()
+            raise InputError(f"{path}: no messages on {topic}")
+        stamps = np.array(stamps, np.int64)
+        if (stamps == 0).all():
+            reader.close()
+            raise InputError(f"{path}: every scan on {topic} has header.stamp 0")
+        if len(frames) > 1:
+            reader.close()
+            raise InputError(f"{path}: scans on {topic} come in several frames {sorted(frames)}")
+        order = np.argsort(stamps, kind="stable")
+        self = cls(path, topic, stamps[order], frames.pop())
+        self._reader, self._conns = reader, conns
+        self._bag_pos = order  # scan i is the bag's message order[i] on this topic
+        self._bag_times = np.array(bag_times, np.int64)
+        return self
+
+    def label(self, i: int) -> str:
+        """How messages name scan i: topic and stamp."""
+        return f"{self.path}:{self.topic}@{self.times_ns[i]}"
+
+    def read(self, i: int) -> np.ndarray:
+        """The points of scan i in its sensor frame, (n, 3) float64."""
+        pos = int(self._bag_pos[i])
+        if self._iter is None or pos < self._next:
+            # Restart at the first message with this bag time (scans arrive almost always in
+            # stamp order, so this is rare).
+            start = int(self._bag_times[pos])
+            self._iter = self._reader.messages(connections=self._conns, start=start)
+            self._next = int(np.searchsorted(self._bag_times, start, side="left"))
+        while self._next < pos:
+            next(self._iter)
+            self._next += 1
+        conn, _, raw = next(self._iter)
+        self._next += 1
+        msg = _deserialize(self._reader, conn, raw, self.path)
+        if _stamp_ns(msg) != self.times_ns[i]:
+            raise InputError(f"{self.path}: {self.topic} changed order between two reads")
+        return pointcloud2_xyz(msg, self.label(i))
+
+    def close(self) -> None:
+        """Close the bag."""
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None

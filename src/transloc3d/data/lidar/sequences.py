@@ -1,0 +1,599 @@
+"""The user's own LiDAR: KITTI odometry, PCD/PLY scans with a poses file, and ROS 1 / ROS 2 bags,
+cut into submaps in the benchmark format so that databases can be built and evaluated on them.
+
+Poses: every pose becomes the pose of the LiDAR in a world frame with z up; the world is then
+shifted so that the first scan sits at the origin. Submap positions are that frame's (y, x) as
+(northing, easting), in metres. KITTI's poses are camera poses (x right, y down, z forward), so
+they need the calibration: ``inv(Tr) @ P @ Tr`` is the LiDAR's pose in the first LiDAR's axes.
+
+Submap frames: a submap's points are expressed in the frame convention of its dataset
+(``SequenceConfig.frame``, see ``transloc3d.data.lidar.frames``): by default the frame of its
+central scan, as a raw query scan is, or the world's axes. Either way the origin is the central
+scan, and a submap made of one scan is exactly what the recogniser makes of that scan as a
+query.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from transloc3d.data.benchmark.files import write_bin, write_locations_csv
+from transloc3d.data.benchmark.layout import PROTOCOL_FILE, DatasetLayout, FolderSpec
+from transloc3d.data.lidar.formats import (
+    SCAN_READERS,
+    EmptyScanError,
+    order_scans,
+    pose_from_values,
+    poses_at,
+    read_kitti_calib,
+    read_poses,
+    read_times,
+)
+from transloc3d.data.lidar.frames import (
+    SENSOR,
+    describe_frame,
+    relative_transform,
+    scan_to_frame,
+)
+from transloc3d.data.lidar.plausibility import check_motion, check_scans, check_speed, sample_scans
+from transloc3d.data.lidar.preprocess import (
+    EmptySubmapError,
+    SparseSubmapError,
+    preprocess_with_count,
+)
+from transloc3d.data.lidar.sequence_file import (
+    POINTS,
+    SEQUENCE_FILE,
+    SequenceConfig,
+    SequenceInfo,
+    read_sequence_info,
+    write_sequence_info,
+)
+from transloc3d.errors import InputError, MissingFileError
+from transloc3d.utils.io import atomic_dir
+
+__all__ = [
+    "FORMATS",
+    "LoadedSequence",
+    "SequenceResult",
+    "load_sequence",
+    "prepare_sequence",
+    "sequence_layout",
+    "sequence_windows",
+    "window_points",
+]
+
+FORMATS = ("kitti", "pcd", "ply", "rosbag")
+SYNTHETIC_RATE_HZ = 10  # scan times when nothing gives them (KITTI without times.txt)
+
+
+# --- loading -----------------------------------------------------------------------------------
+
+
+@dataclass
+class LoadedSequence:
+    """Scans in time order with their LiDAR poses in the dataset frame (z up, first scan at the
+    origin), unique integer timestamps in microseconds, and a reader of scan i (sensor frame;
+    ``EmptyScanError`` for a scan without returns)."""
+
+    labels: list[str]
+    mats: np.ndarray  # (N, 4, 4)
+    stamps_us: np.ndarray  # (N,) int64, increasing
+    read: Callable[[int], np.ndarray]
+    info: dict = field(default_factory=dict)  # provenance, recorded in sequence.json
+    notes: list[str] = field(default_factory=list)  # what the user should know (dropped scans)
+    close: Callable[[], None] = lambda: None
+    times_assumed: bool = False  # no times were given: 10 Hz was assumed
+    #: Other readings of the same pose file (name -> (N, 4, 4)), which the plausibility checks
+    #: try when the poses look wrong, to say what would fix them.
+    alternatives: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def _match_by_time(pose_ns, pose_mats, scan_ns, tol_s: float, where: str, labels: list[str]):
+    """Indices of the scans kept and their poses; leading and trailing scans outside the poses'
+    time span are dropped (a note says how many); a scan inside it without a pose is an error."""
+    if not tol_s >= 0:
+        raise InputError(f"--pose-tolerance: {tol_s} is not a non-negative number of seconds")
+    match = poses_at(pose_ns, pose_mats, scan_ns, int(round(tol_s * 1e9)))
+    if not match.ok.any():
+        raise InputError(
+            f"{where}: no scan has a pose within {tol_s:g} s (scans {scan_ns.min()}..."
+            f"{scan_ns.max()} ns, poses {pose_ns.min()}..{pose_ns.max()} ns): are both on the "
+            "same clock?"
+        )
+    first, last = np.flatnonzero(match.ok)[[0, -1]]
+    inner = np.flatnonzero(~match.ok[first : last + 1]) + first
+    if len(inner):
+        shown = ", ".join(f"{labels[i]} ({match.gap_ns[i] / 1e9:.3f} s)" for i in inner[:3])
+        raise InputError(
+            f"{where}: {len(inner)} scans between posed ones have no pose within {tol_s:g} s "
+            f"(nearest pose in brackets): {shown}{' ...' if len(inner) > 3 else ''}; the poses "
+            "have a gap: raise --pose-tolerance to interpolate across it"
+        )
+    notes = []
+    if first or last < len(scan_ns) - 1:
+        notes.append(
+            f"dropped {first} scans before the first pose and {len(scan_ns) - 1 - last} after "
+            f"the last (no pose within {tol_s:g} s)"
+        )
+    keep = np.arange(first, last + 1)
+    return keep, match.mats[keep], notes
+
+
+def _check_ground_frame(mats: np.ndarray, where: str) -> None:
+    """Refuse trajectories whose world frame is not z up (camera poses: y down, z forward). A
+    ground robot moves in a plane with z as its normal; a straight drive has no plane, so there
+    it must not climb more than it travels."""
+    xyz = mats[:, :3, 3]
+    hint = (
+        "poses must be LiDAR poses in a world frame with z up (camera poses, z forward, are not: "
+        "for KITTI use --format kitti with --calib)"
+    )
+    spread, axes = np.linalg.eigh(np.cov(xyz.T) if len(xyz) > 2 else np.zeros((3, 3)))
+    thin, mid = np.sqrt(np.maximum(spread[:2], 0))
+    if mid > 1.0 and thin < 0.25 * mid:  # planar: its normal must be within 45 degrees of z
+        normal = axes[:, 0]
+        tilt = np.degrees(np.arccos(min(1.0, abs(normal[2]))))
+        if tilt > 45:
+            raise InputError(
+                f"{where}: the trajectory lies in a plane tilted {tilt:.0f} degrees from the x-y "
+                f"plane (normal {np.round(normal, 2).tolist()}); {hint}"
+            )
+    d = np.diff(xyz, axis=0)
+    horizontal = np.linalg.norm(d[:, :2], axis=1).sum()
+    vertical = np.abs(d[:, 2]).sum()
+    if vertical > max(horizontal, 1.0):
+        raise InputError(
+            f"{where}: the poses move {vertical:.1f} m along z but only {horizontal:.1f} m in "
+            f"x-y; {hint}"
+        )
+
+
+def _kitti_frames(numbers, count: int, what: Path, files: list[Path], kind: str) -> np.ndarray:
+    """The rows of a KITTI per-frame file (poses.txt, times.txt) of each scan: row N is frame N,
+    the number in the scan's name, so that a folder with gaps (every 5th scan) pairs right."""
+    if kind != "index":
+        raise InputError(
+            f"{files[0].parent}: KITTI scans are named by frame number (000000.bin); these names "
+            f"are timestamps (e.g. {files[0].name})"
+        )
+    beyond = np.flatnonzero(numbers >= count)
+    if len(beyond):
+        raise InputError(
+            f"{what}: {count} rows, but scan {files[beyond[0]].name} is frame "
+            f"{numbers[beyond[0]]} (KITTI pairs frame N with row N)"
+        )
+    return numbers
+
+
+def _file_sequence(fmt, scans: Path, poses, calib, times, extrinsic, tol_s):
+    ext, reader = SCAN_READERS[fmt]
+    if not scans.is_dir():
+        raise MissingFileError(f"{scans}: scan folder not found")
+    files = [p for p in scans.iterdir() if p.suffix.lower() == ext and p.is_file()]
+    if not files:
+        raise MissingFileError(f"{scans}: no {ext} scans")
+    names = order_scans(files, scans)
+    files = names.files
+    labels = [f.name for f in files]
+    if poses is None:
+        raise InputError(f"--format {fmt} needs --poses")
+    pf = read_poses(poses)
+    info = {"scan_names": names.kind, "pose_layout": pf.layout}
+    scan_ns = names.times_ns
+    frames = None  # KITTI: the row of poses.txt and times.txt of each scan
+    if fmt == "kitti":
+        if pf.layout != "kitti":
+            raise InputError(f"{poses}: --format kitti expects KITTI poses.txt (12 values a line)")
+        if calib is None:
+            raise InputError(
+                f"{poses}: KITTI poses are camera poses (x right, y down, z forward), not LiDAR "
+                "poses: pass the sequence's calibration, --calib <sequence>/calib.txt (its 'Tr:' "
+                "line maps velodyne to camera)"
+            )
+        if extrinsic is not None:
+            raise InputError("--extrinsic does not apply to --format kitti (--calib gives it)")
+        frames = _kitti_frames(names.numbers, len(pf.mats), Path(poses), files, names.kind)
+        tr = read_kitti_calib(calib)
+        mats = np.linalg.inv(tr) @ pf.mats[frames] @ tr
+    else:
+        if calib is not None:
+            raise InputError(f"--calib is for --format kitti; for {fmt} use --extrinsic")
+        mats = pf.mats
+    if times is not None:
+        scan_ns = read_times(times)
+        if frames is not None:
+            scan_ns = scan_ns[_kitti_frames(frames, len(scan_ns), Path(times), files, "index")]
+        elif len(scan_ns) != len(files):
+            raise InputError(f"{times}: {len(scan_ns)} times for {len(files)} scans in {scans}")
+    alternatives = pf.alternatives()
+    keep = np.arange(len(files))
+    notes: list[str] = []
+    if frames is not None:
+        info["pairing"] = "frame number"
+    elif pf.times_ns is not None and scan_ns is not None:
+        keep, mats, notes = _match_by_time(pf.times_ns, mats, scan_ns, tol_s, str(poses), labels)
+        alternatives = {
+            k: poses_at(pf.times_ns, v, scan_ns[keep], int(round(tol_s * 1e9))).mats
+            for k, v in alternatives.items()
+        }
+        info["pairing"] = "timestamp"
+    elif len(pf.mats) != len(files):
+        how = "" if pf.times_ns is None else " (name the scans by timestamp to match by time)"
+        raise InputError(f"{poses}: {len(pf.mats)} poses for {len(files)} scans in {scans}{how}")
+    else:
+        info["pairing"] = "order"
+    if scan_ns is None:
+        scan_ns = pf.times_ns
+    assumed = scan_ns is None
+    if assumed:
+        scan_ns = np.arange(len(files), dtype=np.int64) * (10**9 // SYNTHETIC_RATE_HZ)
+        notes.append(
+            f"no scan times (names are indices, no --times): {SYNTHETIC_RATE_HZ} Hz assumed"
+        )
+    files = [files[i] for i in keep]
+    return LoadedSequence(
+        [labels[i] for i in keep],
+        mats,
+        np.asarray(scan_ns, np.int64)[keep],
+        lambda i: reader(files[i]),
+        info,
+        notes,
+        times_assumed=assumed,
+        alternatives=alternatives,
+    )
+
+
+def _bag_sequence(bag: Path, poses, times, topic, odom_topic, extrinsic, tol_s):
+    from transloc3d.data.lidar.rosbag import BagScans, read_bag_poses
+
+    if topic is None:
+        raise InputError("--format rosbag needs --topic (the sensor_msgs/PointCloud2 topic)")
+    if (poses is None) == (odom_topic is None):
+        raise InputError("--format rosbag needs exactly one of --odom-topic and --poses (TUM)")
+    if times is not None:
+        raise InputError("--times does not apply to --format rosbag (the scans' stamps are used)")
+    info: dict = {"topic": topic}
+    alternatives = {}
+    if odom_topic is not None:
+        pose_ns, pose_mats, frame, child = read_bag_poses(bag, odom_topic)
+        info.update(odom_topic=odom_topic, odom_frame=frame, odom_child_frame=child)
+        where = f"{bag}:{odom_topic}"
+    else:
+        pf = read_poses(poses)
+        if pf.times_ns is None:
+            raise InputError(f"{poses}: poses for a bag need times: use TUM (t x y z qx qy qz qw)")
+        pose_ns, pose_mats, child, where = pf.times_ns, pf.mats, "", str(poses)
+        info["pose_layout"] = pf.layout
+        alternatives = pf.alternatives()
+    scans = BagScans.open(bag, topic)
+    try:
+        info["frame_id"] = scans.frame_id
+        if extrinsic is None and child and scans.frame_id and child != scans.frame_id:
+            raise InputError(
+                f"{bag}: {odom_topic} gives poses of {child!r}, the scans are in "
+                f"{scans.frame_id!r}: pass the pose of {scans.frame_id!r} in {child!r} as "
+                "--extrinsic x y z qx qy qz qw (0 0 0 0 0 0 1 if they are the same frame)"
+            )
+        labels = [scans.label(i) for i in range(len(scans.times_ns))]
+        keep, mats, notes = _match_by_time(pose_ns, pose_mats, scans.times_ns, tol_s, where, labels)
+    except BaseException:
+        scans.close()
+        raise
+    tol_ns = int(round(tol_s * 1e9))
+    alternatives = {
+        k: poses_at(pose_ns, v, scans.times_ns[keep], tol_ns).mats for k, v in alternatives.items()
+    }
+    info["pairing"] = "timestamp"
+    return LoadedSequence(
+        [labels[i] for i in keep],
+        mats,
+        scans.times_ns[keep],
+        lambda i: scans.read(int(keep[i])),
+        info,
+        notes,
+        scans.close,
+        alternatives=alternatives,
+    )
+
+
+def load_sequence(
+    fmt: str,
+    scans: str | os.PathLike,
+    poses: str | os.PathLike | None = None,
+    calib: str | os.PathLike | None = None,
+    times: str | os.PathLike | None = None,
+    *,
+    topic: str | None = None,
+    odom_topic: str | None = None,
+    extrinsic=None,
+    pose_tolerance: float = 0.1,
+    checks: bool = True,
+) -> LoadedSequence:
+    """Scans, their LiDAR poses and timestamps; ``close()`` it when done (bags stay open).
+
+    Scans of a folder are ordered by the number in their names; KITTI scans take the row of
+    their frame number in poses.txt and times.txt; otherwise, when both the scans (names or
+    ``times``) and the poses (TUM) have times they are matched by time, else one pose per scan in
+    order. ``extrinsic`` (x y z qx qy qz qw): the LiDAR's pose in the posed frame (odometry's
+    child frame), applied to every pose; KITTI uses ``calib`` instead. ``checks``: refuse poses
+    that are evidently not metres in a z-up world (``transloc3d.data.lidar.plausibility``; reads a
+    dozen scans), and note what merely looks odd."""
+    if fmt not in FORMATS:
+        raise InputError(f"unknown sequence format {fmt!r} ({', '.join(FORMATS)})")
+    scans = Path(scans)
+    if fmt == "rosbag":
+        seq = _bag_sequence(scans, poses, times, topic, odom_topic, extrinsic, pose_tolerance)
+    else:
+        if topic is not None or odom_topic is not None:
+            raise InputError("--topic and --odom-topic are for --format rosbag")
+        seq = _file_sequence(fmt, scans, poses, calib, times, extrinsic, pose_tolerance)
+    try:
+        seq.info.update(format=fmt, scans=str(scans), poses=None if poses is None else str(poses))
+        if calib is not None:
+            seq.info["calib"] = str(calib)
+        if extrinsic is not None:
+            seq.info["extrinsic"] = [float(x) for x in extrinsic]
+            ext_m = pose_from_values(extrinsic, "--extrinsic")  # the LiDAR in the posed frame
+            seq.mats = seq.mats @ ext_m
+            seq.alternatives = {k: v @ ext_m for k, v in seq.alternatives.items()}
+        if (seq.stamps_us < 0).any():
+            raise InputError(f"{scans}: negative scan times")
+        us = (seq.stamps_us + 500) // 1000  # ns -> us
+        dup = np.flatnonzero(np.diff(us) <= 0)
+        if len(dup):
+            a, b = seq.labels[dup[0]], seq.labels[dup[0] + 1]
+            raise InputError(
+                f"{scans}: {b} is not later than {a} ({us[dup[0] + 1]} <= {us[dup[0]]} us): scan "
+                "times must increase (and differ by at least a microsecond)"
+            )
+        seq.stamps_us = us
+        seq.mats = seq.mats.copy()
+        seq.mats[:, :3, 3] -= seq.mats[0, :3, 3]  # the first scan at the origin, axes kept
+        where = str(poses if poses is not None else scans)
+        _check_ground_frame(seq.mats, where)
+        if checks:
+            _check_plausible(seq, where)
+    except BaseException:
+        seq.close()
+        raise
+    return seq
+
+
+def _check_plausible(seq: LoadedSequence, where: str) -> None:
+    """The checks of ``transloc3d.data.lidar.plausibility``; notes go to ``seq.notes``."""
+    xyz = seq.mats[:, :3, 3]
+    if not seq.times_assumed:
+        check_speed(xyz, seq.stamps_us / 1e6, where)
+    seq.notes += check_motion(xyz, where)
+    sample = sample_scans(seq.read, seq.mats, seq.alternatives)
+    seq.notes += check_scans(sample, xyz, where)
+
+
+# --- submaps -----------------------------------------------------------------------------------
+
+
+def sequence_layout(dataset: str, cfg: SequenceConfig) -> DatasetLayout:
+    """The folder and CSV names of a dataset cut with ``cfg``."""
+    tag = f"{cfg.window:g}m_{cfg.spacing:g}" if not cfg.single_scan else f"scan_{cfg.spacing:g}"
+    spec = FolderSpec(f"pointcloud_{tag}", f"pointcloud_locations_{tag}.csv")
+    return DatasetLayout(dataset, spec, spec)
+
+
+def sequence_windows(mats: np.ndarray, cfg: SequenceConfig) -> list[tuple[int, list[int]]]:
+    """(centre scan, scans) of each submap, by distance travelled in x-y; no scan is the centre
+    of two submaps (so no timestamp repeats, however fine the spacing)."""
+    xy = mats[:, :2, 3]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    eps = 1e-6  # metres; keeps scans exactly `spacing` apart from missing a step to rounding
+    out: list[tuple[int, list[int]]] = []
+    if cfg.single_scan:
+        last = -np.inf
+        for k, a in enumerate(arc):
+            if a >= last + cfg.spacing - eps:
+                out.append((k, [k]))
+                last = a
+        return out
+    for c in np.arange(cfg.window / 2, arc[-1] - cfg.window / 2 + eps, cfg.spacing):
+        k = int(np.clip(np.searchsorted(arc, c - eps), 0, len(arc) - 1))
+        if out and out[-1][0] == k:
+            continue  # scans farther apart than the spacing: this step has no scan of its own
+        lo, hi = np.searchsorted(arc, [c - cfg.window / 2 - eps, c + cfg.window / 2 - eps])
+        out.append((k, list(range(lo, max(hi, lo + 1)))))
+    return out
+
+
+def window_points(
+    seq: LoadedSequence,
+    centre: int,
+    scans: list[int],
+    frame: str,
+    cache: dict,
+    no_returns: list[str] | None = None,
+) -> np.ndarray:
+    """The scans of the submap centred on scan ``centre``, in its submap frame (``frame``: see
+    ``transloc3d.data.lidar.frames``), before preprocessing. The central scan goes through
+    ``scan_to_frame``, as a query does. ``cache`` keeps each scan's points as read (None for a
+    scan without returns, which contributes nothing and whose error goes to ``no_returns``)."""
+    parts = []
+    for s in scans:
+        if s not in cache:
+            try:
+                cache[s] = seq.read(s)
+            except EmptyScanError as exc:
+                cache[s] = None
+                if no_returns is not None:
+                    no_returns.append(str(exc))
+        p = cache[s]
+        if p is None:
+            continue
+        if s == centre:
+            parts.append(scan_to_frame(p, frame, seq.mats[s], seq.labels[s]))
+        else:
+            a, b = relative_transform(seq.mats, centre, s, frame)
+            parts.append(p @ a.T + b)
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+
+@dataclass
+class SequenceResult:
+    """What prepare_sequence wrote: the run folder, submaps, scans read, padded submaps, and
+    the submaps skipped for being empty or too sparse after cropping and ground removal."""
+
+    path: Path
+    submaps: int
+    scans: int
+    padded: int
+    empty: int = 0
+    notes: list[str] = field(default_factory=list)
+    frame: str = SENSOR
+    sparse: int = 0
+
+    def __str__(self) -> str:
+        skipped = []
+        if self.empty:
+            skipped.append(f"{self.empty} empty after cropping and ground removal, skipped")
+        if self.sparse:
+            skipped.append(f"{self.sparse} with too few points left, skipped")
+        lines = [
+            f"wrote {self.submaps} submaps from {self.scans} scans to {self.path} "
+            f"({', '.join([f'{self.padded} padded to {POINTS} by resampling', *skipped])})",
+            f"frame: {describe_frame(self.frame)}",
+        ]
+        return "\n".join(lines + [f"note: {n}" for n in self.notes])
+
+
+def _check_dataset(
+    out: Path, dataset: str, cfg: SequenceConfig, layout: DatasetLayout
+) -> SequenceInfo:
+    """The dataset's sequence.json (or a new one); refuses to mix cuts or preprocessing."""
+    from transloc3d.data.benchmark.protocol import dataset_protocol
+
+    ds = out / dataset
+    if (ds / PROTOCOL_FILE).is_file():
+        existing = dataset_protocol(out, dataset)
+        if existing.layout != layout:
+            raise InputError(
+                f"{ds / PROTOCOL_FILE}: its runs use {existing.layout.test.folder}, this one "
+                f"would use {layout.test.folder}: use the same window and spacing"
+            )
+        if not (ds / SEQUENCE_FILE).is_file():
+            raise InputError(
+                f"{ds}: has runs but no {SEQUENCE_FILE}, so their preprocessing is unknown: "
+                "prepare them again, or use another --dataset"
+            )
+    if not (ds / SEQUENCE_FILE).is_file():
+        return SequenceInfo(cfg, {})
+    info = read_sequence_info(ds)
+    if info.config != cfg:
+        old, new = info.config.to_dict(), cfg.to_dict()
+        diff = {k: (old.get(k), new[k]) for k in new if old.get(k) != new[k]}
+        raise InputError(
+            f"{ds / SEQUENCE_FILE}: its runs were prepared with other settings {diff} "
+            "(existing, this run): every run of a dataset must be prepared alike"
+        )
+    return info
+
+
+def _listed(what: str, items: list[str]) -> list[str]:
+    """One note of the first three ``items`` and how many more, or none."""
+    if not items:
+        return []
+    more = f" and {len(items) - 3} more" if len(items) > 3 else ""
+    return [f"{len(items)} {what}: {'; '.join(items[:3])}{more}"]
+
+
+def prepare_sequence(
+    fmt: str,
+    scans: str | os.PathLike,
+    poses: str | os.PathLike | None,
+    out: str | os.PathLike,
+    dataset: str,
+    run: str,
+    cfg: SequenceConfig | None = None,
+    calib: str | os.PathLike | None = None,
+    times: str | os.PathLike | None = None,
+    **load_options,
+) -> SequenceResult:
+    """Write out/<dataset>/<run>/<folder>/<timestamp>.bin and its CSV, sequence.json (the cut and
+    preprocessing parameters, per-run provenance) and a protocol.json whose test set has every
+    run of the dataset as database and queries (the whole area). ``load_options``: topic,
+    odom_topic, extrinsic, pose_tolerance (see ``load_sequence``)."""
+    from transloc3d.data.benchmark.protocol import write_protocol_file
+
+    cfg = cfg or SequenceConfig()
+    if not run or run.startswith(".") or Path(run).name != run:
+        raise InputError(f"--run: {run!r} is not a folder name")
+    layout = sequence_layout(dataset, cfg)
+    out = Path(out)
+    info = _check_dataset(out, dataset, cfg, layout)
+    pre = cfg.preprocess()
+    seq = load_sequence(fmt, scans, poses, calib, times, **load_options)
+    try:
+        windows = sequence_windows(seq.mats, cfg)
+        if not windows:
+            raise InputError(
+                f"{poses or scans}: the trajectory is shorter than one {cfg.window:g} m window"
+            )
+        cache: dict[int, np.ndarray | None] = {}
+        padded = empty = 0
+        sparse: list[str] = []
+        no_returns: list[str] = []
+        with atomic_dir(out / dataset / run) as tmp:
+            names, positions = [], []
+            for centre, idx in windows:
+                pts = window_points(seq, centre, idx, pre.frame, cache, no_returns)
+                for s in [s for s in cache if s < idx[0]]:
+                    del cache[s]  # windows move forward: earlier scans are not needed again
+                try:
+                    # A generator of its own per submap (seeded as a query's is): a submap of
+                    # one scan is then exactly what the recogniser makes of that scan.
+                    cloud, kept = preprocess_with_count(pts, pre)
+                except SparseSubmapError as exc:
+                    sparse.append(f"{seq.labels[centre]}: {exc}")
+                    continue
+                except EmptySubmapError:
+                    empty += 1
+                    continue
+                padded += kept < POINTS
+                write_bin(tmp / layout.test.folder / f"{seq.stamps_us[centre]}.bin", cloud)
+                names.append(str(seq.stamps_us[centre]))
+                x, y = seq.mats[centre][:2, 3]
+                positions.append((y, x))
+            if not names:
+                raise InputError(
+                    f"{scans}: every submap is empty after cropping to +-{cfg.crop:g} m and "
+                    f"removing the ground, or has fewer than {pre.min_points} points left"
+                    + (f" ({sparse[0]})" if sparse else "")
+                    + (f" ({no_returns[0]})" if no_returns else "")
+                )
+            write_locations_csv(tmp / layout.test.csv, names, np.array(positions).reshape(-1, 2))
+    finally:
+        seq.close()
+    seq.notes += _listed("scans without returns, left out", no_returns)
+    seq.notes += _listed("submaps skipped, too few points", sparse)
+    info.runs[run] = {**seq.info, "scans_used": len(seq.labels), "submaps": len(names)}
+    write_sequence_info(out / dataset, info)
+    runs = sorted(p.name for p in (out / dataset).iterdir() if p.is_dir() and p.name[0] != ".")
+    write_protocol_file(
+        out / dataset / PROTOCOL_FILE,
+        layout,
+        (),
+        [],
+        [{"name": dataset, "runs": runs, "whole_area": True, "neighbour_radius": 25.0}],
+    )
+    return SequenceResult(
+        out / dataset / run,
+        len(names),
+        len(seq.labels),
+        padded,
+        empty,
+        seq.notes,
+        pre.frame,
+        len(sparse),
+    )
