@@ -58,7 +58,7 @@ def _recording(work: Path):
 
 
 def _read_recording(path: Path) -> dict:
-    from transloc3d.data.formats import read_poses
+    from transloc3d.data.lidar.formats import read_poses
 
     pf = read_poses(path / "poses.tum")
     files = sorted((path / "scans").glob("*.pcd"), key=lambda f: int(f.stem))
@@ -101,7 +101,7 @@ def _stats(errors: np.ndarray, selves: np.ndarray | None, distances: np.ndarray)
 
 
 def measure(ckpt: Path, work: Path, rec: dict, lap1: Path, poses_file: Path) -> dict:
-    from transloc3d.data.formats import read_pcd
+    from transloc3d.data.lidar.formats import read_pcd
     from transloc3d.retrieval.recognizer import PlaceRecognizer
 
     files, poses, lap = rec["files"], rec["poses"], rec["lap"]

@@ -32,7 +32,7 @@ t0 = time.perf_counter()
 import torch
 t1 = time.perf_counter()
 from transloc3d.cli import build_parser
-from transloc3d.retrieval.commands import _read_cloud
+from transloc3d.cli.index import _read_cloud
 from transloc3d.retrieval.index import PlaceIndex
 from transloc3d.retrieval.recognizer import PlaceRecognizer
 t2 = time.perf_counter()

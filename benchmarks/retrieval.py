@@ -77,7 +77,7 @@ def measure_spread(checkpoint: Path, root: Path, dataset: str, radius: float):
     place-centre covariances, their spectra and rho = sqrt(tr S_within / tr S_centres)."""
     import torch
 
-    from transloc3d.data.protocol import build_test_sets
+    from transloc3d.data.benchmark.protocol import build_test_sets
     from transloc3d.eval.evaluate import resolve_test_sets, set_descriptors
     from transloc3d.eval.metrics import evaluate_sets
     from transloc3d.models.checkpoint import read_checkpoint

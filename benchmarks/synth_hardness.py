@@ -23,8 +23,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, environment, write_json  # noqa: E402
-from transloc3d.data.benchmark import read_bin  # noqa: E402
-from transloc3d.data.protocol import build_test_sets, build_training_tuples  # noqa: E402
+from transloc3d.data.benchmark.files import read_bin
+from transloc3d.data.benchmark.protocol import build_test_sets, build_training_tuples  # noqa: E402
 from transloc3d.models import build_model  # noqa: E402
 from transloc3d.sparse import collate  # noqa: E402
 from transloc3d.utils.runtime import tune_allocator  # noqa: E402
