@@ -5,7 +5,7 @@
     python benchmarks/accuracy.py full --root DATA_FULL --runs DIR --snapshot
 
 Each (variant, seed) is one ``transloc3d train`` run in its own process, under
-``DIR/STUDY/VARIANT/seedS``, with the study's recipe (``configs/train/*.yaml``) and the variant's
+``DIR/STUDY/VARIANT/seedS``, with the study's recipe (a shipped training config) and the variant's
 model overrides; then its ``best.pt`` (chosen on validation) and its ``init.pt`` (the random
 initial weights) are evaluated on the test runs. Finished runs are kept, unfinished ones resumed,
 so the study can be interrupted and rerun, across sessions if need be. After every run the JSON
@@ -26,7 +26,7 @@ Studies:
 * ``ablations``: Table 4 (w/o ARF, w/o ECA, w/o point-wise reweighting, w/o transformer) and
   Table 5 (2, 3, 4, 6 branches instead of 5; dilated instead of enlarged kernels) of the paper,
   and MinkLoc3D beside them, on the ``small`` synthetic preset with the demo's recipe
-  (``configs/train/synthetic_tiny.yaml``), seeds 0, 1, 2 by default. The seed sets the initial
+  (``synthetic_tiny``), seeds 0, 1, 2 by default. The seed sets the initial
   weights, the sampler's order and the augmentations; the data stay the same.
 * ``full``: TransLoc3D and MinkLoc3D on the ``full`` preset with ``synthetic_full.yaml``.
 
@@ -56,9 +56,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, environment, write_json  # noqa: E402
+from transloc3d.utils.config import PACKAGED_CONFIGS  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIGS = REPO / "configs" / "train"
+CONFIGS = PACKAGED_CONFIGS / "train"
 
 #: Study -> (recipe, dataset test set, default seeds, variants: label -> overrides).
 STUDIES = {

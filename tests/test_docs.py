@@ -218,12 +218,15 @@ def _parse(argv: list[str], where: str) -> argparse.Namespace:
 
 def _check_train_overrides(ns: argparse.Namespace, where: str) -> None:
     from transloc3d.train.config import TrainConfig, load_train_config
+    from transloc3d.utils.config import packaged_configs
 
     if not ns.overrides:
         return
-    config = ns.config if ns.config is None or ns.config.is_absolute() else REPO / ns.config
+    config = ns.config
+    if config is not None and config not in packaged_configs("train"):
+        config = REPO / config if (REPO / config).is_file() else None  # a placeholder: FILE
     try:
-        if config is not None and config.is_file():
+        if config is not None:
             load_train_config(config, list(ns.overrides))
         else:
             TrainConfig().replace(list(ns.overrides))
@@ -311,7 +314,7 @@ def test_the_checker_catches_mistakes():
         "transloc3d train --config FILE --out DIR --max-step 3",  # abbreviation
         "transloc3d eval --checkpoint a.pt --root DIR --dataset x --batchsize 4",
         "transloc3d synth --out DIR [--preset mini|large]",
-        "transloc3d train --config configs/train/synthetic_tiny.yaml --out d optim.lrate=1",
+        "transloc3d train --config synthetic_tiny --out d optim.lrate=1",
         "torchrun --nproc-per-node=2 --node_rank=R -m transloc3d train --config F --out D",
         "transloc3d index create --checkpoint C --out I",
     ]
@@ -417,8 +420,12 @@ def test_training_page_names_every_config_key_and_file():
         if dataclasses.is_dataclass(default):
             for sub in dataclasses.fields(default):
                 assert f"`{sub.name}`" in page, f"{f.name}.{sub.name}"
-    for config in sorted((REPO / "configs" / "train").glob("*.yaml")):
-        assert f"`configs/train/{config.name}`" in page, config.name
+    from transloc3d.utils.config import packaged_configs
+
+    names = packaged_configs("train")
+    assert len(names) >= 4
+    for name in names:
+        assert f"| `{name}` |" in page, name
 
 
 # -- running the cheap commands and the examples --------------------------------------------------
@@ -474,7 +481,7 @@ def workspace(tmp_path_factory):
     train = _doc_command("python-api.md", "transloc3d train")
     resume = _doc_command("training.md", "transloc3d train --resume")
     assert resume == ["train", "--resume", "runs/tiny"]
-    train[train.index("--config") + 1] = str(REPO / "configs/train/synthetic_tiny.yaml")
+    assert train[train.index("--config") + 1] == "synthetic_tiny"  # found by name, from anywhere
     with _cwd(root):
         _main(synth + ["--workers", "1"])
         _main(prepare)

@@ -6,21 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
-import yaml
 
-from transloc3d.demo.run import DEMO_EPOCHS, DEMO_RECIPE, run_demo, shortened_schedule
+from transloc3d.demo.run import DEMO_EPOCHS, demo_recipe, run_demo, shortened_schedule
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def test_recipe_is_the_synthetic_tiny_config():
-    cfg = yaml.safe_load((REPO / "configs" / "train" / "synthetic_tiny.yaml").read_text())
-    for section, value in DEMO_RECIPE.items():
-        if isinstance(value, dict):
-            for key, v in value.items():
-                assert cfg[section][key] == v, f"{section}.{key}"
-        else:
-            assert cfg[section] == value, section
 
 
 def test_shortened_schedule_keeps_the_milestones_in_proportion():
@@ -36,7 +25,7 @@ def test_shortened_schedule_keeps_the_milestones_in_proportion():
     assert shortened_schedule(three, 3)["milestones"] == [1, 2]
     with pytest.raises(ValueError, match="at least 1"):
         shortened_schedule(recipe, 0)
-    assert DEMO_EPOCHS == 15 and DEMO_RECIPE["schedule"]["epochs"] == 30
+    assert DEMO_EPOCHS == 15 and demo_recipe()[0]["schedule"]["epochs"] == 30
     assert shortened_schedule(recipe, DEMO_EPOCHS)["milestones"] == [10]
 
 

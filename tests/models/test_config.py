@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import yaml
 
@@ -15,8 +13,9 @@ from transloc3d.models import (
     config_from_dict,
     load_config,
 )
+from transloc3d.utils.config import PACKAGED_CONFIGS
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "models"
+CONFIGS = PACKAGED_CONFIGS / "models"
 
 
 def test_shipped_configs_are_the_published_models():

@@ -194,23 +194,24 @@ def test_unknown_key_and_wrong_type_name_the_key_and_file(tmp_path):
 
 
 def test_repo_configs_load():
-    from pathlib import Path
 
     from transloc3d.train.config import load_train_config
+    from transloc3d.utils.config import packaged_configs
 
-    configs = sorted((Path(__file__).parents[2] / "configs" / "train").glob("*.yaml"))
+    configs = packaged_configs("train")
     assert len(configs) >= 4
-    for path in configs:
+    for name, path in configs.items():
         cfg = load_train_config(path)
         assert cfg.model_config.name in ("transloc3d", "minkloc3d")
+        assert load_train_config(name) == cfg  # the same config by name
 
 
 def test_model_overrides_apply_to_a_model_given_by_path_or_name(tmp_path):
-    from pathlib import Path
 
     from transloc3d.train.config import load_train_config
+    from transloc3d.utils.config import packaged_configs
 
-    tiny = Path(__file__).parents[2] / "configs" / "train" / "synthetic_tiny.yaml"
+    tiny = packaged_configs("train")["synthetic_tiny"]
     cfg = load_train_config(tiny, ["model.arf=false", "model.branches=3"])
     m = cfg.model_config
     assert m.name == "transloc3d" and m.arf is False and m.branches == 3

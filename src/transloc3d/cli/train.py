@@ -20,7 +20,9 @@ def register(subparsers) -> None:
         epilog="Overrides are dotted keys of the config, e.g. optim.lr=1e-4 "
         "sampler.batch_size=64 'schedule.milestones=[40,60]'.",
     )
-    p.add_argument("--config", type=Path, help="training config YAML (configs/train/*.yaml)")
+    p.add_argument(
+        "--config", help="training config: a shipped one by name (synthetic_tiny, ...) or a YAML"
+    )
     p.add_argument("--out", type=Path, help="run folder to create")
     p.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue the run in RUN_DIR")
     p.add_argument("--root", help="dataset root (overrides data.root)")

@@ -3,8 +3,8 @@
 Steps, each reused when already done (an interrupted demo goes on where it stopped):
 
 1. the ``small`` synthetic benchmark under ``OUT/data`` (generated once);
-2. TransLoc3D and MinkLoc3D trained with the same recipe (:data:`DEMO_RECIPE`, the one in
-   ``configs/train/synthetic_tiny.yaml``) for the same number of epochs (:data:`DEMO_EPOCHS`
+2. TransLoc3D and MinkLoc3D trained with the same recipe (:data:`DEMO_CONFIG`, the shipped
+   ``synthetic_tiny`` training config) for the same number of epochs (:data:`DEMO_EPOCHS`
    unless told otherwise, the recipe's schedule shortened in proportion), under ``OUT/runs``;
    an unfinished run is resumed, a finished one kept;
 3. both trained models and their random initial weights (``init.pt``) evaluated under the
@@ -25,25 +25,20 @@ from pathlib import Path
 from transloc3d.errors import InputError
 from transloc3d.utils.io import atomic_write_text
 
-#: The training recipe of the demo (the paper's, sized for minutes on 2 CPU cores); the same
-#: keys and values as configs/train/synthetic_tiny.yaml, which a test keeps equal.
-DEMO_RECIPE = {
-    "data": {"setting": "synthetic", "workers": 1},
-    "sampler": {
-        "batch_size": 16,
-        "batch_size_limit": 32,
-        "batch_expansion_th": 0.7,
-        "batch_expansion_rate": 1.4,
-    },
-    "loss": {"name": "triplet", "margin": 0.2, "swap": True},
-    "miner": {"name": "batch_hard"},
-    "optim": {"name": "adam", "lr": 1e-3, "weight_decay": 0.0},
-    "schedule": {"epochs": 30, "milestones": [20], "gamma": 0.1},
-    "augment": {"enabled": True},
-    "validation": {"every_epochs": 5, "metric": "ar_1"},
-    "checkpoint": {"every_steps": 10},
-    "seed": 0,
-}
+#: The training recipe of the demo: the paper's, sized for minutes on 2 CPU cores, as shipped
+#: in the package's configs/train/ (``transloc3d train --config synthetic_tiny``).
+DEMO_CONFIG = "synthetic_tiny"
+
+
+def demo_recipe() -> tuple[dict, Path]:
+    """The demo's training config as a mapping, and the file it was read from."""
+    import yaml
+
+    from transloc3d.utils.config import config_file
+
+    path = config_file(DEMO_CONFIG, "train", "training config")
+    return yaml.safe_load(path.read_text(encoding="utf-8")), path
+
 
 #: The demo's epochs: the recipe's 30 halved (its learning-rate drop moved from epoch 20 to 10)
 #: so that the first command, setup included, fits 15 minutes on a slow 2-core CPU (at 20
@@ -119,7 +114,7 @@ def _train(out, root, model, epochs, device, progress, preset):
     from transloc3d.train.config import config_from_mapping
     from transloc3d.train.trainer import Trainer, run_progress
 
-    recipe = json.loads(json.dumps(DEMO_RECIPE))
+    recipe, path = demo_recipe()
     recipe["model"] = {"name": model}
     recipe["data"]["root"] = str(root)
     recipe["device"] = device
@@ -127,7 +122,7 @@ def _train(out, root, model, epochs, device, progress, preset):
         recipe["sampler"].update(MINI_SAMPLER)
     recipe["schedule"] = shortened_schedule(recipe["schedule"], epochs)
     recipe["validation"]["every_epochs"] = min(recipe["validation"]["every_epochs"], epochs)
-    cfg = config_from_mapping(recipe, "the demo's recipe")
+    cfg = config_from_mapping(recipe, f"the demo's recipe ({path.name})", base=path.parent)
     run = out / "runs" / model
     progress_so_far = run_progress(run)
     resume = False

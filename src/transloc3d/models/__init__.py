@@ -1,6 +1,6 @@
 """Networks assembled from transloc3d.modules on the transloc3d.sparse engine.
 
->>> model = build_model("configs/models/transloc3d.yaml")   # or a dict, a dataclass, a name
+>>> model = build_model("transloc3d")      # a name, a YAML path, a dict or a dataclass
 >>> desc = model.embed([points_a, points_b])                 # (2, 256) descriptors
 
 The names below load lazily (their modules import torch), so that `transloc3d --help`, which

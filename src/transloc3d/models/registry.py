@@ -17,7 +17,8 @@ def build_model(cfg: ModelConfig | dict | str | os.PathLike) -> PlaceRecognition
     """The network a configuration describes, freshly initialised (float32, CPU).
 
     ``cfg`` is a config dataclass, a dict (its ``name`` selects the model), the path of a YAML
-    file such as ``configs/models/transloc3d.yaml``, or a bare model name for its defaults.
+    file (the package ships ``configs/models/transloc3d.yaml``), or a bare model name for its
+    defaults.
     """
     config = load_config(cfg)
     return MODELS[config.name](config)

@@ -14,9 +14,15 @@ from pathlib import Path
 
 import yaml
 
-from transloc3d.errors import InputError, MissingFileError
+from transloc3d.errors import InputError
 from transloc3d.models.config import ModelConfig, config_from_dict, load_config
-from transloc3d.utils.config import ConfigError, apply_overrides, from_mapping, to_mapping
+from transloc3d.utils.config import (
+    ConfigError,
+    apply_overrides,
+    config_file,
+    from_mapping,
+    to_mapping,
+)
 from transloc3d.utils.io import atomic_write_text
 
 
@@ -261,11 +267,11 @@ def config_from_mapping(data: dict, where: str, base: Path | None = None) -> Tra
 def load_train_config(
     path: str | os.PathLike, overrides: list[str] | None = None, root: str | None = None
 ) -> TrainConfig:
-    """Read a training YAML, apply ``dotted.key=value`` overrides and ``root``."""
-    path = Path(path)
+    """Read a training YAML (a path, or the name of a config that ships with transloc3d:
+    ``synthetic_tiny``, ``oxford_baseline``, ...), apply ``dotted.key=value`` overrides and
+    ``root``."""
+    path = config_file(path, "train", "training config")
     where = f"train config {path}"
-    if not path.is_file():
-        raise MissingFileError(f"{path}: training config not found")
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:

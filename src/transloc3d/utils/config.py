@@ -10,8 +10,10 @@ takes ``dotted.key=value`` strings (values parsed as YAML: ``optim.lr=1e-4``,
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 import typing
+from pathlib import Path
 from typing import Any
 
 import yaml
@@ -21,6 +23,31 @@ from transloc3d.errors import InputError
 
 class ConfigError(InputError):
     """An invalid config: the message names the key and where it came from."""
+
+
+#: The configs that ship with the package: ``configs/train/*.yaml`` and ``configs/models``.
+PACKAGED_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def packaged_configs(kind: str) -> dict[str, Path]:
+    """Name -> file of the configs of ``kind`` ("train" or "models") that ship with transloc3d."""
+    return {p.stem: p for p in sorted((PACKAGED_CONFIGS / kind).glob("*.yaml"))}
+
+
+def config_file(value: str | os.PathLike, kind: str, what: str) -> Path:
+    """The YAML file ``value`` names: a path to a file, or the name of a config that ships
+    with the package (``synthetic_tiny``, ``oxford_baseline``, ...). Refused naming both the
+    path and the shipped names when it is neither."""
+    path = Path(value)
+    if path.is_file():
+        return path
+    shipped = packaged_configs(kind)
+    if str(value) in shipped:
+        return shipped[str(value)]
+    raise ConfigError(
+        f"{value}: no {what} file of that name, nor a {what} that ships with transloc3d "
+        f"({', '.join(shipped)})"
+    )
 
 
 def _type_name(hint) -> str:
