@@ -152,6 +152,19 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def portable_command(argv: list[str]) -> str:
+    """The command line as a reader of the docs can run it from a clone: ``python`` and the
+    script, with absolute paths under the current folder written relative to it."""
+    cwd = Path.cwd().resolve()
+    out = []
+    for arg in argv:
+        p = Path(arg)
+        if p.is_absolute() and p.resolve().is_relative_to(cwd):
+            arg = str(p.resolve().relative_to(cwd))
+        out.append(arg)
+    return " ".join(["python", *out])
+
+
 def environment(device: torch.device) -> dict:
     return {
         "cpu": cpu_model(),
@@ -163,7 +176,7 @@ def environment(device: torch.device) -> dict:
         if device.type == "cuda"
         else platform.processor() or platform.machine(),
         "platform": platform.platform(),
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "command": portable_command(sys.argv),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
 

@@ -1,7 +1,8 @@
-"""Render the benchmark JSON files under benchmarks/results/ as the README's markdown tables.
+"""Render the benchmark JSON files under benchmarks/results/ as markdown tables, with the
+verdicts against benchmarks/targets.yaml.
 
-python benchmarks/report.py [FILE.json ...]      # print the tables
-python benchmarks/report.py --readme README.md   # rewrite the README's table blocks
+python benchmarks/report.py [FILE.json ...]           # print the tables
+python benchmarks/report.py --readme docs/results.md  # rewrite a page's table blocks
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import sys
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from targets import TARGETS, verdict  # noqa: E402
 
 
 def _one_thread(r: dict) -> str:
@@ -67,9 +70,15 @@ def _header(payload: dict) -> str:
         f"{min(readings):.0f}-{max(readings):.0f}"
     )
     return (
-        f"`{env['command']}` — torch {env['torch']}, {env['threads']} threads, {env['device']}, "
-        f"fp32 GEMM peak {summary['gemm_peak_gflops']:.0f} GFLOP/s ({when})"
+        f"`{env['command']}` ({env['date'][:10]}) — {_cpu(env)}, {env['threads']} threads, "
+        f"torch {env['torch']}, {env['device']}, fp32 GEMM peak "
+        f"{summary['gemm_peak_gflops']:.0f} GFLOP/s ({when})"
     )
+
+
+def _cpu(env: dict) -> str:
+    """The CPU model where the run recorded it (runs before 2026-12-21 did not)."""
+    return env.get("cpu") or "CPU model not recorded"
 
 
 def _best(r: dict) -> str:
@@ -98,6 +107,14 @@ def model_table(payload: dict) -> str:
             f"| {r['clouds_per_s']:.1f} | {r['gflop_per_cloud']:.2f} | {r['gflop_per_s']:.0f} "
             f"| {r['pct_of_gemm_peak']:.1f} | {_best(r)} | {_mib(r)} |"
         )
+    floor = TARGETS["model"]["transloc3d_batch16_pct_of_gemm_peak_min"]
+    for r in payload["results"]:
+        if r["kind"] == "inference" and r["model"] == "transloc3d" and r["batch"] == 16:
+            lines += [
+                "",
+                f"TransLoc3D inference at batch 16: {r['pct_of_gemm_peak']:.1f} % of the GEMM "
+                f"peak (target at least {floor:.0f} %: {verdict(r['pct_of_gemm_peak'] >= floor)}).",
+            ]
     lines += [
         "",
         "| model | training step (forward, loss, backward, Adam) | batch | s/step "
@@ -149,22 +166,22 @@ def train_table(payload: dict) -> str:
             f"| {r['gflop_per_s']:.0f} | {r['pct_of_gemm_peak']:.1f} "
             f"({r['pct_of_gemm_peak_best_step']:.1f}) | {_mib(r)} |"
         )
-    s = payload["summary"]
+    s, goal = payload["summary"], TARGETS["train"]
     targets = []
     for model in ("transloc3d", "minkloc3d"):
         share = s.get(f"{model}_batch32_outside_network_share")
         if share is not None:
-            met = "met" if s[f"{model}_batch32_outside_share_met"] else "not met"
+            limit = goal["outside_network_share_max"]
             targets.append(
-                f"{model} outside the network at batch 32: {_pct(share)} % "
-                f"(target at most {100 * s['target_outside_network_share_max']:.0f} %: {met})"
+                f"{model} outside the network at batch 32: {_pct(share)} % (target at most "
+                f"{100 * limit:.0f} %: {verdict(share <= limit)})"
             )
     pct = s.get("transloc3d_batch32_pct_of_peak")
     if pct is not None:
-        met = "met" if s["transloc3d_batch32_pct_met"] else "not met"
+        floor = goal["transloc3d_batch32_pct_of_gemm_peak_min"]
         targets.append(
             f"transloc3d training step at batch 32: {pct:.1f} % of the GEMM peak "
-            f"(target at least {s['target_transloc3d_pct_of_peak_min']:.0f} %: {met})"
+            f"(target at least {floor:.0f} %: {verdict(pct >= floor)})"
         )
     if targets:
         lines += ["", "; ".join(targets) + "."]
@@ -301,6 +318,9 @@ def first_command_table(payload: dict) -> str:
     for label, row in demo["table"].items():
         cells = ["—" if row[k] is None else f"{row[k]:.1f}" for k in ("ar_1", "ar_1pct")]
         lines.append(f"| {label} | {cells[0]} | {cells[1]} |")
+    limit = TARGETS["first_command"]["minutes_max"]
+    minutes = payload["wall_s"] / 60
+    lines += ["", f"Target: at most {limit} minutes ({verdict(minutes <= limit)})."]
     return "\n".join(lines)
 
 
@@ -340,6 +360,25 @@ def retrieval_table(payload: dict) -> str:
                 f"| {k['build_peak_mib']:.0f} | {k['index_mib']:.0f} | {_num(lat['median_ms'])} "
                 f"| {100 * k['top1_agreement']:.2f} % | {speed:.1f} |"
             )
+    goal = TARGETS["retrieval"]
+    for size in payload["sizes"]:
+        if size["size"] != goal["entries"]:
+            continue
+        for kind, k in size["kinds"].items():
+            if kind == "flat":
+                continue
+            ok = (
+                k["top1_agreement"] >= goal["top1_agreement_min"]
+                and k.get("speedup_vs_exact", 1.0) >= goal["speedup_vs_exact_min"]
+                and k["build_s"] / 60 <= goal["build_minutes_max"]
+            )
+            lines += [
+                "",
+                f"{kind} at {size['size']:,} entries against the targets (top-1 agreement at least "
+                f"{100 * goal['top1_agreement_min']:.0f} %, at least "
+                f"{goal['speedup_vs_exact_min']}x the exact index's throughput, built in at most "
+                f"{goal['build_minutes_max']} minutes): {verdict(ok)}.",
+            ]
     return "\n".join(lines)
 
 

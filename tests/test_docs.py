@@ -390,11 +390,15 @@ def test_table_blocks_have_a_renderer_and_results():
             assert kind in report.RENDERERS, f"{page.name}: no renderer for {name} ({kind})"
             blocks.setdefault(name, []).append(page.name)
     expected = {
-        "first_command": ["README.md"],
-        "model": ["README.md"],
-        "train": ["README.md"],
+        "first_command": ["README.md", "results.md"],
+        "model": ["results.md"],
+        "train": ["results.md"],
         "sparse_conv": ["engine.md"],
-        "retrieval": ["README.md", "place-database.md"],
+        "retrieval": ["place-database.md", "results.md"],
+        "accuracy_ablations": ["results.md"],
+        "accuracy_full": ["results.md"],
+        "frames": ["place-database.md", "results.md"],
+        "query_startup": ["place-database.md"],
     }
     assert {name: blocks.get(name) for name in expected} == expected
 
@@ -532,13 +536,55 @@ def test_python_api_examples_run(workspace):
     assert (workspace / "map.npz").is_file()
 
 
+def _printed_outputs(path: Path) -> dict[str, str]:
+    """Python block -> the output the page says it prints (a ``text`` block after "prints")."""
+    text = path.read_text(encoding="utf-8")
+    pattern = r"^```python\n(.*?)^```\n\nprints\n\n```text\n(.*?)^```"
+    return dict(re.findall(pattern, text, re.S | re.M))
+
+
 @pytest.mark.parametrize("page", ["README.md", "docs/engine.md"])
-def test_python_examples_run(page):
+def test_python_examples_run_and_print_what_the_page_says(page):
     blocks = _python_blocks(REPO / page)
     assert blocks
+    printed = _printed_outputs(REPO / page)
+    if page == "README.md":
+        assert len(printed) == 1, "the README's snippet shows what it prints"
     with _cwd(REPO):
         for block in blocks:
-            exec(compile(block, page, "exec"), {})
+            out = io.StringIO()
+            with contextlib.redirect_stdout(out):
+                exec(compile(block, page, "exec"), {})
+            if block in printed:
+                assert out.getvalue() == printed[block], f"{page}: the snippet printed otherwise"
+
+
+#: Paths of the machines the project ran on: a reader cannot run a command that names them.
+MACHINE_PATH = re.compile(r"(?<![\w.~])/(tmp|work|root|home|Users|mnt)/")
+
+
+def test_no_page_names_a_path_of_the_machine_it_was_made_on():
+    found = [
+        f"{page.relative_to(REPO)}:{n}: {line.strip()[:100]}"
+        for page in PAGES
+        for n, line in enumerate(page.read_text(encoding="utf-8").splitlines(), 1)
+        if MACHINE_PATH.search(line)
+    ]
+    assert not found, "\n".join(found)
+
+
+def test_machine_path_pattern_finds_what_it_is_for():
+    hits = ["`--root /tmp/small`", "(/work/runs/x)", "cd /home/me/data", "=/root/x"]
+    assert all(MACHINE_PATH.search(h) for h in hits)
+    misses = ["runs/tmp/x", "data/work/a", "../shared/data/real_submaps/", "~/tmp/x"]
+    assert not any(MACHINE_PATH.search(m) for m in misses)
+
+
+def test_the_readme_is_a_front_door():
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    assert len(readme.splitlines()) <= 200
+    # Results tables live in docs/results.md; the README keeps the demo's.
+    assert re.findall(r"<!-- BEGIN (\w+)", readme) == ["first_command"]
 
 
 # -- docstrings -----------------------------------------------------------------------------------

@@ -39,8 +39,18 @@ def test_demo_on_mini_then_rerun_reuses_everything(tmp_path, capsys):
         "MinkLoc3D (trained)",
         "MinkLoc3D (random weights)",
     ]
-    for row in result.table.values():
-        assert 0.0 <= row["ar_1"] <= 100.0
+    # Each row is its own checkpoint's AR@1, evaluated here again without the descriptor cache:
+    # a row wired to the wrong checkpoint (trained and random swapped) fails.
+    from transloc3d.eval import evaluate_checkpoints
+
+    checkpoints = [
+        out / "runs" / model / name for model in ("transloc3d", "minkloc3d")
+        for name in ("best.pt", "init.pt")
+    ]  # fmt: skip
+    again = evaluate_checkpoints(checkpoints, out / "data", ["synthetic"], use_cache=False)
+    for label, ck in zip(labels, again.checkpoints, strict=True):
+        assert result.table[label]["ar_1"] == ck.datasets["synthetic"].ar_1, label
+    assert result.table["TransLoc3D (trained)"] != result.table["TransLoc3D (random weights)"]
     index = (out / "INDEX.md").read_text()
     for name in result.files:
         assert f"`{name}`" in index

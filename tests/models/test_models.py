@@ -195,8 +195,11 @@ def test_float32_input_into_float64_model():
     model = _tiny("transloc3d").eval()
     x, _ = collate([blob_cloud(0).float()], 0.05)
     with torch.no_grad():
-        assert model(x).dtype == torch.float64
-    assert isinstance(np.asarray(model.embed([blob_cloud(0)])), np.ndarray)
+        forward = model(x)
+    assert forward.dtype == torch.float64
+    embedded = model.embed([blob_cloud(0).float()])  # the same cloud through embed
+    assert embedded.dtype == torch.float64
+    torch.testing.assert_close(embedded, forward)
 
 
 @pytest.mark.parametrize("name", ["transloc3d", "minkloc3d"])
