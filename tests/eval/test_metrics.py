@@ -1,4 +1,4 @@
-"""Recall metrics of SPEC §5 on cases small enough to work out by hand."""
+"""Recall metrics of the PointNetVLAD protocol on cases small enough to work out by hand."""
 
 from __future__ import annotations
 

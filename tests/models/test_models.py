@@ -23,8 +23,8 @@ def _tiny(name: str, **changes):
 
 # -- parameter counts ----------------------------------------------------------------------------
 def _transloc3d_expected(c=64, s=(256, 128, 128, 64, 64, 64), f=512, k=64, out=256) -> dict:
-    """The paper's network counted by hand from SPEC §2 (convs without bias; BN = 2 per channel;
-    the reference's Conv1d value/transform maps carry a bias)."""
+    """The paper's network counted by hand from its Section 3 (convs without bias; BN = 2 per
+    channel; the reference's Conv1d value/transform maps carry a bias)."""
     bn = 2 * c
     stem = 125 * c + bn + 8 * c * c + bn
     cc = c * c
@@ -45,7 +45,7 @@ def test_transloc3d_paper_parameter_count():
     expected = _transloc3d_expected()
     assert {k: v for k, v in counts.items() if k != "total"} == expected
     assert counts["total"] == pytest.approx(10.97e6, rel=0.01)
-    assert counts["pooling"] == pytest.approx(8.5e6, rel=0.01)  # SPEC: NetVLAD ~8.5 M
+    assert counts["pooling"] == pytest.approx(8.5e6, rel=0.01)  # NetVLAD: about 8.5 M
 
 
 def test_minkloc3d_published_parameter_count():
@@ -79,7 +79,7 @@ def test_full_transloc3d_tiny_forward():
     assert aux["local_features"].num_channels == 512
 
 
-# -- per-cloud exactness (SPEC §6) -----------------------------------------------------------------
+# -- per-cloud exactness --------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["transloc3d", "minkloc3d"])
 def test_descriptor_depends_on_its_own_cloud_only(name):
     model = _tiny(name).eval()

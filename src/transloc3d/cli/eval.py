@@ -19,10 +19,11 @@ def register(subparsers) -> None:
     e = subparsers.add_parser(
         "eval",
         help="AR@1, AR@1%% and Recall@N of checkpoints under the benchmark protocol",
-        description="Evaluate checkpoints on the test sets under ROOT (SPEC §5): every ordered "
-        "pair of different runs, Recall@1..25 and AR@1% averaged over the pairs. Prints a "
-        "table (rows: checkpoints; columns: test sets), optionally writes the metrics as JSON "
-        "and one Recall@N plot comparing the checkpoints. Descriptors are cached per "
+        description="Evaluate checkpoints on the test sets under ROOT (the PointNetVLAD "
+        "protocol): every ordered pair of different runs, Recall@1..25 and AR@1% averaged "
+        "over the pairs. Prints a table (rows: checkpoints; columns: test sets), optionally "
+        "writes the metrics as JSON and one Recall@N plot comparing the checkpoints. "
+        "Descriptors are cached per "
         "(checkpoint hash, test set key) under ROOT/.transloc3d_cache/descriptors/.",
     )
     e.add_argument("--checkpoint", required=True, nargs="+", type=Path, metavar="CKPT")

@@ -41,8 +41,8 @@ def demo_recipe() -> tuple[dict, Path]:
 
 
 #: The demo's epochs: the recipe's 30 halved (its learning-rate drop moved from epoch 20 to 10)
-#: so that the first command, setup included, fits 15 minutes on a slow 2-core CPU (at 20
-#: epochs it took 15.3 and 16.1 minutes on a host whose fp32 GEMM peak read 130 GFLOP/s). The
+#: so that the first command, setup included, fits its target on a slow 2-core CPU
+#: (benchmarks/targets.yaml; the measurements behind the choice: docs/results.md). The
 #: recipe's own 30 epochs (``--epochs 30``) are what the ablation study trains.
 DEMO_EPOCHS = 15
 

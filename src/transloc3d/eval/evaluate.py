@@ -1,4 +1,4 @@
-"""Evaluation of checkpoints under the benchmark protocol (SPEC §5), with a descriptor cache.
+"""Evaluation of checkpoints under the PointNetVLAD protocol, with a descriptor cache.
 
 ``evaluate_checkpoints(checkpoints, root, datasets)`` embeds every database submap of each test
 set once per checkpoint, scores every ordered pair of different runs with

@@ -1,5 +1,5 @@
-"""Recall metrics of the PointNetVLAD protocol (SPEC §5), shared by training's validation and
-by evaluation.
+"""Recall metrics of the PointNetVLAD protocol (Recall@N over ordered run pairs, AR@1%),
+shared by training's validation and by evaluation.
 
 For every ordered pair (database run, query run) of different runs, each query with at least one
 true neighbour in that database is counted; Recall@N is the share of them whose first true

@@ -26,11 +26,8 @@ class PlaceRecognitionNet(nn.Module):
     consecutive groups of whole clouds of at most that many voxels, as few and as even as
     possible (:func:`~transloc3d.modules.segments.group_clouds`); :meth:`cloud_vectors` runs
     per group and :meth:`head` once on the whole batch. Eval-mode computation is per cloud, so
-    the descriptors are the same, and peak memory stops growing with the batch. Per-cloud cost
-    rises in small groups (per-operation overhead): on a 2-core CPU, 2-cloud groups cost 34 ms
-    per cloud, 4-cloud groups 29-32 ms and 6-16-cloud groups 27-29 ms; at batch 16, groups of
-    4 x 4, 6 + 5 + 5, 8 + 8 and one group of 16 ran within 2 % of each other (best of 6).
-    ``None`` turns it off.
+    the descriptors are the same, and peak memory stops growing with the batch (the default's
+    cost: docs/models.md, Design notes). ``None`` turns it off.
     """
 
     #: About five 4096-point submaps at voxel size 0.01.

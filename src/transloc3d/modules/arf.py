@@ -123,7 +123,7 @@ class AdaptiveReceptiveField(nn.Module):
             # For autograd: one softmax, and the branches' weights by unbind, whose backward
             # stacks their gradients once. Indexing e[:, i] costs a full-size zero tensor and
             # an accumulation per branch in the backward pass, and in-place ops on the logits'
-            # view a copy of the slices: fusion forward + backward at 32 submaps 186 -> 74 ms.
+            # view a copy of the slices (docs/models.md, Design notes).
             w = torch.softmax(logits, dim=1)
             ws = w.unbind(1)
             acc = ws[0] * outs[0].feats
@@ -133,8 +133,8 @@ class AdaptiveReceptiveField(nn.Module):
             return (y, w) if return_weights else y
         # softmax(l) . x == (sum_i e_i x_i) / sum_i e_i with e = exp(l - max l): the weighted sum
         # accumulates branch by branch and divides once, instead of a softmax over a strided
-        # axis, a stack of the branch outputs and a product as large as both (3x faster on CPU).
-        # In place: the logits serve nothing else (15 % of the fusion's time at 4 submaps).
+        # axis, a stack of the branch outputs and a product as large as both. In place: the
+        # logits serve nothing else.
         e = logits.sub_(logits.detach().amax(1, keepdim=True)).exp_()
         total = e.sum(1)
         acc = e[:, 0] * outs[0].feats

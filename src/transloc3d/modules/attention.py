@@ -30,9 +30,7 @@ class _AttentionCore(torch.autograd.Function):
     autograd would save the softmax) and 1 / (c + eps). Why by hand: autograd ran this over
     whole (H, N, S) tensors, with the per-cloud split and concatenation, a division and the
     softmax each costing passes over memory in both directions; here each block's backward
-    stays in L2. Forward + backward at 32 submaps: 196 -> 159 ms at S = 256, 106 -> 98 ms at
-    S = 128, unchanged at S = 64 (its small GEMMs and per-block calls dominate); a training
-    step 2.75 -> 2.66 s.
+    stays in L2 (what it saved: docs/models.md, Design notes).
 
     Backward, per block, with g the output gradient and i = 1 / (c + eps):
     ``dV_j = i * (E^T g)``, ``dA = g V_j^T``, ``t = rowdot(V_j, E^T g)`` (= sum_rows dA * E),
@@ -151,8 +149,7 @@ class ExternalAttention(nn.Module):
         """forward without autograd, one cloud and head at a time: the energies of a block
         (n_b x S, L2-sized) are exponentiated in place and feed the value GEMM while still in
         cache, and each GEMM writes its block of the result in place (no head transpose, no
-        concatenation, no copy back to (N, C)). 15-20 % faster per layer than whole-tensor
-        passes at S = 128-256 on CPU."""
+        concatenation, no copy back to (N, C)). Equal to :meth:`forward` to rounding."""
         n, h, s_ = len(x), self.heads, self.memory_size
         d = self.channels // h
         feats = x.feats
@@ -172,7 +169,7 @@ class ExternalAttention(nn.Module):
                 # The slot softmax is diag(1 / r) E with E = exp(e - max) (in place) and r its
                 # row sums. The division by r moves to the (n_b, d) output rows, and the
                 # columns' sums of the softmax are one GEMV (E^T / r): one pass fewer over the
-                # (n_b, S) block (9-15 % faster per layer at S = 64-256).
+                # (n_b, S) block.
                 a.sub_(a.amax(1, keepdim=True)).exp_()
                 inv_rows = a.sum(1).reciprocal_()
                 scaled = values[:, j] / (torch.mv(a.t(), inv_rows)[:, None] + self.eps)

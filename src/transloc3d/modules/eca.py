@@ -45,8 +45,9 @@ class ECA(nn.Module):
     def channel_weights(self, x: SparseTensor) -> torch.Tensor:
         """(B, C) weights in (0, 1), one row per cloud."""
         pooled = x.segment_mean()
-        # The 1-in, 1-out channel convolution as windows times the kernel: on (B, C) this
-        # small, 5x faster than nn.Conv1d's oneDNN call.
+        # The 1-in, 1-out channel convolution as windows times the kernel: on a (B, C) this
+        # small, nn.Conv1d's library call costs more than the arithmetic (docs/models.md,
+        # Design notes).
         pad = (self.kernel_size - 1) // 2
         windows = F.pad(pooled, (pad, pad)).unfold(1, self.kernel_size, 1)
         return torch.sigmoid(windows @ self.conv.weight.view(self.kernel_size))

@@ -86,7 +86,7 @@ class NetVLAD(nn.Module):
 
     def project(self, v: torch.Tensor) -> torch.Tensor:
         """(B, output_dim) descriptors of (B, K * D) VLAD vectors: projection, BN, gating. The
-        projection's weight (32 MB at the paper's size) is read once per call whatever B is,
+        projection's weight (K * D * output_dim floats) is read once per call whatever B is,
         so callers that split a batch should project the whole batch at once."""
         y = self.out_norm(v @ self.projection)
         return self.gating(y) if self.gating is not None else y

@@ -23,7 +23,7 @@ class GeM(nn.Module):
 
     def forward(self, x: SparseTensor) -> torch.Tensor:
         # x^p as exp(p log x) (x >= eps > 0): PyTorch's pow with a tensor exponent takes a
-        # scalar path per element, 3.6x slower on CPU than the vectorised exp and log.
+        # scalar path per element on CPU, the exp and log are vectorised (docs/models.md).
         powered = x.feats.clamp(min=self.eps).log().mul(self.p).exp()
         return x.segment_mean(powered).pow(1.0 / self.p)
 

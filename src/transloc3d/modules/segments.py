@@ -65,8 +65,8 @@ def group_clouds(sizes: list[int], max_voxels: int) -> list[list[int]]:
     """Consecutive groups of the clouds of ``sizes`` voxels: as few as groups of at most
     ``max_voxels`` allow (a larger cloud alone), and as even as possible.
 
-    Why even: per-cloud cost rises steeply in small groups (per-operation overhead), so a batch
-    of 16 submaps runs faster as 8 + 8 than as 11 + 5."""
+    Why even: per-cloud cost rises steeply in small groups (per-operation overhead), so two
+    groups of 8 cost less than 11 + 5 (docs/models.md, Design notes)."""
     greedy = _greedy_groups(sizes, max_voxels)
     g = len(greedy)
     if g == 1:

@@ -32,8 +32,8 @@ def tune_allocator() -> bool:
 
     PyTorch's CPU allocator hands every tensor to ``malloc``; glibc serves large ones with fresh
     page mappings and unmaps them on free, so every new activation tensor pays one page fault per
-    4 KiB (on the 2-core benchmark machine a whole TransLoc3D forward ran 12 % faster without
-    them). Raising glibc's mmap and trim thresholds (1 GiB / 2 GiB) makes freed memory reusable;
+    4 KiB (what that cost: docs/models.md, Design notes). Raising glibc's mmap and trim
+    thresholds (1 GiB / 2 GiB) makes freed memory reusable;
     the resident set then stays near its peak. Returns whether it took effect (glibc only).
     """
     libc = _libc()

@@ -1,6 +1,6 @@
 """The PointNetVLAD benchmark layout on disk: reading and validating runs, CSVs and submaps.
 
-Layout (SPEC §4)::
+Layout (as PointNetVLAD distributes the benchmark)::
 
     <root>/<dataset>/<run>/<folder>/<timestamp>.bin      4096 x 3 float64, finite, in [-1, 1]
     <root>/<dataset>/<run>/<csv>                          columns timestamp,northing,easting

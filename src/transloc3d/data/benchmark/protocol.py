@@ -1,6 +1,7 @@
 """The PointNetVLAD protocol: test regions, run lists, training tuples and evaluation sets.
 
-Distances are planar (northing, easting) in metres. Boundaries, as in SPEC §3-4:
+Distances are planar (northing, easting) in metres. Boundaries, as PointNetVLAD's code draws
+them:
 
 - training positive: distance < positive_radius (10 m baseline, 12.5 m refinement), self excluded;
 - training non-negative: distance <= 50 m (self included), so a negative is > 50 m;
@@ -489,7 +490,8 @@ def build_validation_sets(
     cache_dir: str | os.PathLike | None = None,
     use_cache: bool = True,
 ) -> EvalSets:
-    """Validation from training runs only (never the test set, SPEC §6).
+    """Validation from training runs only (never the test set: the reference code chose its
+    best model by the test score, which overstates it).
 
     Every training run is a database (its submaps outside the test regions); only the
     validation runs have queries (all their submaps), so the pairs to score are those whose
