@@ -32,7 +32,7 @@ t0 = time.perf_counter()
 import torch
 t1 = time.perf_counter()
 from transloc3d.cli import build_parser
-from transloc3d.cli.index import _read_cloud
+from transloc3d.data.lidar.formats import read_cloud
 from transloc3d.retrieval.index import PlaceIndex
 from transloc3d.retrieval.recognizer import PlaceRecognizer
 t2 = time.perf_counter()
@@ -40,7 +40,7 @@ index = PlaceIndex.load(sys.argv[1])
 t3 = time.perf_counter()
 rec = PlaceRecognizer.from_checkpoint(sys.argv[2], index)
 t4 = time.perf_counter()
-points, prepared = _read_cloud(Path(sys.argv[3]), "auto")
+points, prepared = read_cloud(Path(sys.argv[3]))
 rec.query(points, 5, prepared=prepared)
 t5 = time.perf_counter()
 rec.query(points, 5, prepared=prepared)

@@ -249,12 +249,6 @@ def agreement(index, queries: np.ndarray, truth: np.ndarray) -> float:
     return float((index.search(queries, 1)[1][:, 0] == truth).mean())
 
 
-def index_bytes(index) -> int:
-    import faiss
-
-    return int(faiss.serialize_index(index._index).size)
-
-
 def run_size(n: int, kinds: list[str], args, rho: float, shape: dict | None) -> dict:
     from transloc3d.retrieval.index import IndexSpec, PlaceIndex, default_nlist
 
@@ -289,7 +283,7 @@ def run_size(n: int, kinds: list[str], args, rho: float, shape: dict | None) -> 
         row["kinds"]["flat"] = {
             "build_s": flat_s,
             "build_peak_mib": flat_mem,
-            "index_mib": index_bytes(flat) / 2**20,
+            "index_mib": flat.nbytes() / 2**20,
             "latency": exact_lat,
             "top1_agreement": 1.0,
         }
@@ -318,7 +312,7 @@ def run_size(n: int, kinds: list[str], args, rho: float, shape: dict | None) -> 
             "params": index.spec.params(),
             "build_s": build_s,
             "build_peak_mib": mem,
-            "index_mib": index_bytes(index) / 2**20,
+            "index_mib": index.nbytes() / 2**20,
             "sweep": tried,
             sweep_name: chosen,
             "latency": lat,

@@ -102,6 +102,7 @@ def test_save_and_load_round_trip(tmp_path, kind):
     np.testing.assert_array_equal(back.positions, index.positions)
     with np.load(path, allow_pickle=False) as z:
         head = json.loads(z["header"].tobytes())
+        assert index.nbytes() == back.nbytes() == z["index"].size  # the faiss part of the file
     assert head["schema"] == "transloc3d.place_index" and head["version"] == 2
     assert (head["model_hash"], head["checkpoint_hash"]) == ("m" * 64, "c" * 64)
     assert head["descriptor_size"] == D and head["kind"] == kind and head["count"] == 600

@@ -14,8 +14,6 @@ from transloc3d.cli.data import POSE_VALUES, add_pose_source_options
 from transloc3d.data.lidar.frames import FRAMES
 from transloc3d.errors import InputError, MissingFileError
 
-CLOUD_SUFFIXES = (".bin", ".pcd", ".ply")
-
 
 def register(subparsers) -> None:
     """Add this stage's subcommands to the `transloc3d` parser."""
@@ -251,37 +249,10 @@ def _describe_index(index) -> list[str]:
     return lines
 
 
-def _read_cloud(path: Path, fmt: str):
-    """(points, prepared) of one query file."""
-    from transloc3d.data.benchmark.files import read_bin
-    from transloc3d.data.lidar.formats import read_kitti_scan, read_pcd, read_ply
-
-    fmt = _file_format(path, fmt)
-    if fmt == "submap":
-        return read_bin(path), True
-    reader = {"kitti": read_kitti_scan, "pcd": read_pcd, "ply": read_ply}[fmt]
-    return reader(path), False
-
-
-def _file_format(path: Path, fmt: str) -> str:
-    """The format of a query file: ``fmt``, or for auto its suffix (a .bin of exactly one
-    submap's bytes is a prepared submap, another .bin a KITTI scan)."""
-    from transloc3d.data.benchmark.files import BIN_BYTES
-
-    if fmt != "auto":
-        return fmt
-    suffix = path.suffix.lower()
-    if suffix == ".bin":
-        return "submap" if path.stat().st_size == BIN_BYTES else "kitti"
-    if suffix in (".pcd", ".ply"):
-        return suffix[1:]
-    raise InputError(f"{path}: unknown cloud format (expected {', '.join(CLOUD_SUFFIXES)})")
-
-
 def _query_files(path: Path) -> list[Path]:
     """The clouds of a file or folder, in the order of the numbers in their names where they
     have them (as prepare-sequence orders scans), else by name."""
-    from transloc3d.data.lidar.formats import order_scans
+    from transloc3d.data.lidar.formats import CLOUD_SUFFIXES, order_scans
 
     if path.is_dir():
         files = [p for p in path.iterdir() if p.suffix.lower() in CLOUD_SUFFIXES and p.is_file()]
@@ -298,6 +269,8 @@ def _query_files(path: Path) -> list[Path]:
 
 def _sequence_format(path: Path, fmt: str) -> str:
     """The prepare-sequence format of a folder or bag queried with poses."""
+    from transloc3d.data.lidar.formats import CLOUD_SUFFIXES
+
     if fmt in ("kitti", "pcd", "ply", "rosbag"):
         return fmt
     if fmt == "submap":
@@ -312,6 +285,8 @@ def _sequence_format(path: Path, fmt: str) -> str:
 
 def _queries(args):
     """(name, points, pose, prepared) of each cloud to query, read one at a time."""
+    from transloc3d.data.lidar.formats import read_cloud
+
     path, fmt = args.cloud, args.format
     with_poses = args.poses is not None or args.odom_topic is not None
     for opt in ("calib", "times", "extrinsic"):
@@ -358,7 +333,7 @@ def _queries(args):
         return
     files = _query_files(path)
     for f in files:
-        points, prepared = _read_cloud(f, fmt)
+        points, prepared = read_cloud(f, fmt)
         yield str(f), points, _one_pose(args, len(files)), prepared
 
 
@@ -373,12 +348,12 @@ def _one_pose(args, count: int):
 
 
 def _stdin_query(args, line: str):
-    from transloc3d.data.lidar.formats import pose_from_values
-
     """(name, points, pose, prepared) of one line of stdin: a path, optionally its pose."""
+    from transloc3d.data.lidar.formats import pose_from_values, read_cloud
+
     path, *pose = line.split()
     pose = pose_from_values([float(x) for x in pose], path) if pose else None
-    points, prepared = _read_cloud(Path(path), args.format)
+    points, prepared = read_cloud(Path(path), args.format)
     return path, points, pose, prepared
 
 

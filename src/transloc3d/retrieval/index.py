@@ -401,6 +401,10 @@ class PlaceIndex:
         self.threshold = None if threshold is None else _check_threshold(threshold)
         self.threshold_source = "" if threshold is None else str(source)
 
+    def nbytes(self) -> int:
+        """Bytes of the faiss index as it is written to a file (0 while empty)."""
+        return 0 if self._index is None else int(_faiss().serialize_index(self._index).size)
+
     def descriptors(self) -> np.ndarray:
         """(n, D) float32 descriptors of every entry, reconstructed from the index."""
         if len(self) == 0:

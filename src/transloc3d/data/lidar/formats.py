@@ -132,6 +132,39 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
     return keep_returns(np.stack([rec[a] for a in "xyz"], 1).astype(np.float64), path)
 
 
+#: Suffixes of the cloud files a query may be: benchmark submaps or KITTI scans, PCD, PLY.
+CLOUD_SUFFIXES = (".bin", ".pcd", ".ply")
+
+
+def cloud_format(path: str | os.PathLike, fmt: str = "auto") -> str:
+    """The format of a cloud file: ``fmt``, or for ``auto`` its suffix (a .bin of exactly one
+    benchmark submap's bytes is a prepared ``submap``, another .bin a ``kitti`` scan)."""
+    from transloc3d.data.benchmark.files import BIN_BYTES
+
+    if fmt != "auto":
+        return fmt
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".bin":
+        return "submap" if path.stat().st_size == BIN_BYTES else "kitti"
+    if suffix in (".pcd", ".ply"):
+        return suffix[1:]
+    raise InputError(f"{path}: unknown cloud format (expected {', '.join(CLOUD_SUFFIXES)})")
+
+
+def read_cloud(path: str | os.PathLike, fmt: str = "auto") -> tuple[np.ndarray, bool]:
+    """(points, prepared) of one cloud file: a benchmark submap (prepared, in [-1, 1]) or a raw
+    scan in metres in its sensor frame (KITTI .bin, PCD, PLY); see :func:`cloud_format`."""
+    from transloc3d.data.benchmark.files import read_bin
+
+    fmt = cloud_format(path, fmt)
+    if fmt == "submap":
+        return read_bin(path), True
+    if fmt not in SCAN_READERS:
+        raise InputError(f"{path}: unknown cloud format {fmt!r}")
+    return SCAN_READERS[fmt][1](path), False
+
+
 SCAN_READERS = {
     "kitti": (".bin", read_kitti_scan),
     "pcd": (".pcd", read_pcd),
