@@ -69,6 +69,7 @@ LAZY_PACKAGES = (
     "transloc3d.retrieval",
     "transloc3d.data.benchmark",
     "transloc3d.data.lidar",
+    "transloc3d.viz",
 )
 
 
