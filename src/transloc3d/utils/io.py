@@ -13,6 +13,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from transloc3d.errors import InputError
+
 
 def _fsync_dir(path: Path) -> None:
     try:
@@ -59,6 +61,24 @@ def atomic_write_bytes(dest: str | os.PathLike, data: bytes) -> None:
 def atomic_write_text(dest: str | os.PathLike, text: str, encoding: str = "utf-8") -> None:
     """Write ``text`` to ``dest`` atomically."""
     atomic_write_bytes(dest, text.encode(encoding))
+
+
+def check_replaceable(dest: str | os.PathLike, written, what: str) -> None:
+    """Refuse to replace the folder ``dest`` (with :func:`atomic_dir`, which deletes the old
+    one) when it holds anything but entries this tool writes there (``written``: their names):
+    a user's own files in it would be lost. An absent or empty folder is replaceable."""
+    dest = Path(dest)
+    if not dest.exists():
+        return
+    if not dest.is_dir():
+        raise InputError(f"{dest}: exists and is not a folder; {what} is written as a folder")
+    foreign = sorted(p.name for p in dest.iterdir() if p.name not in set(written))
+    if foreign:
+        more = f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
+        raise InputError(
+            f"{dest}: holds files this tool did not write ({', '.join(foreign[:5])}{more}); "
+            f"replacing it with {what} would delete them: move them, or choose another folder"
+        )
 
 
 @contextlib.contextmanager

@@ -44,7 +44,7 @@ def test_pcd_errors_name_the_file(tmp_path):
     )
     assert np.allclose(F.read_pcd(tmp_path / "ok.pcd"), PTS)
     (tmp_path / "cut.pcd").write_bytes((head + "DATA binary\n").encode() + b"\0" * 20)
-    with pytest.raises(ValueError, match="cut.pcd: cannot read PCD"):
+    with pytest.raises(ValueError, match=r"cut.pcd: the PCD header claims 3 points, the data"):
         F.read_pcd(tmp_path / "cut.pcd")
     noz = head.replace("FIELDS x y z", "FIELDS x y w")
     (tmp_path / "noz.pcd").write_bytes(
@@ -184,3 +184,40 @@ def test_poses_at_interpolates_within_tolerance():
     # Only the pose before is within 0.5 s: it is used as is.
     m = F.poses_at(times, poses, np.array([s // 4]), s // 2)
     assert m.ok.tolist() == [True] and np.allclose(m.mats[0], _pose(0.0, 0))
+
+
+@pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])
+@pytest.mark.parametrize(("change", "held"), [("fewer", 4500), ("more", 5500)])
+def test_a_pcd_whose_header_and_data_disagree_is_refused(tmp_path, encoding, change, held):
+    """A file cut short at a point boundary, or one whose header claims fewer points than it
+    holds: both would pass for another scan without a word."""
+    from pypcd4 import Encoding, PointCloud
+
+    pts = np.random.default_rng(0).uniform(-5, 5, (held, 3)).astype(np.float32)
+    PointCloud.from_xyz_points(pts).save(tmp_path / "a.pcd", encoding=Encoding(encoding))
+    raw = (tmp_path / "a.pcd").read_bytes()
+    for key in (b"WIDTH", b"POINTS"):  # the header says 100 points
+        raw = raw.replace(key + b" " + str(held).encode(), key + b" 100")
+    (tmp_path / "lying.pcd").write_bytes(raw)
+    with pytest.raises(
+        ValueError, match=rf"lying.pcd: the PCD header claims 100 points, the data holds {held}"
+    ):
+        F.read_pcd(tmp_path / "lying.pcd")
+    assert F.read_pcd(tmp_path / "a.pcd").shape == (held, 3)  # the honest file reads
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian"])
+@pytest.mark.parametrize("held", [2, 4])
+def test_a_ply_whose_header_and_data_disagree_is_refused(tmp_path, fmt, held):
+    pts = np.tile(PTS, (2, 1))[:held]
+    head = f"ply\nformat {fmt} 1.0\nelement vertex 3\n"
+    head += "property float x\nproperty float y\nproperty float z\nend_header\n"
+    if fmt == "ascii":
+        body = "".join(f"{a} {b} {c}\n" for a, b, c in pts).encode()
+    else:
+        body = pts.astype("<f4").tobytes()
+    (tmp_path / "lying.ply").write_bytes(head.encode() + body)
+    with pytest.raises(
+        ValueError, match=rf"lying.ply: the PLY header claims 3 vertices.*holds {held}"
+    ):
+        F.read_ply(tmp_path / "lying.ply")

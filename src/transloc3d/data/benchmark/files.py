@@ -35,6 +35,7 @@ from transloc3d.data.benchmark.layout import (  # noqa: F401
 )
 from transloc3d.errors import InputError, MissingFileError
 from transloc3d.utils.io import atomic_path
+from transloc3d.utils.paths import inside
 
 POINTS_PER_SUBMAP = 4096
 BIN_BYTES = POINTS_PER_SUBMAP * 3 * 8
@@ -214,15 +215,24 @@ def read_locations_csv(path: Path, problems: list[str]) -> tuple[list[str], np.n
 def _read_folder(
     root: Path, layout: DatasetLayout, run: str, spec: FolderSpec, problems: list[str]
 ) -> SubmapList:
-    run_dir = root / layout.name / run
-    parsed = read_locations_csv(run_dir / spec.csv, problems)
+    # The dataset folder may be a link (a large dataset kept elsewhere); what its files name
+    # must stay inside it.
+    ds_dir = root / layout.name
+    run_dir = inside(ds_dir, ds_dir / run, "run folder")
+    parsed = read_locations_csv(inside(ds_dir, run_dir / spec.csv, "CSV"), problems)
     timestamps, positions = parsed if parsed else ([], np.zeros((0, 2)))
-    folder = run_dir / spec.folder
+    folder = inside(ds_dir, run_dir / spec.folder, "submap folder")
     if not folder.is_dir():
         problems.append(f"{folder}: missing submap folder")
         present: set[str] = set()
     else:
-        present = {p[:-4] for p in os.listdir(folder) if p.endswith(".bin")}
+        present = set()
+        with os.scandir(folder) as entries:
+            for e in entries:
+                if e.name.endswith(".bin"):
+                    if e.is_symlink():  # a link may lead anywhere: it must stay inside
+                        inside(ds_dir, e.path, "submap")
+                    present.add(e.name[:-4])
     if parsed and folder.is_dir():
         for ts in timestamps:
             if ts not in present:

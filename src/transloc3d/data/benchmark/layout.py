@@ -18,6 +18,7 @@ import numpy as np
 
 from transloc3d.errors import InputError, MissingFileError
 from transloc3d.utils.io import atomic_write_text
+from transloc3d.utils.paths import path_component
 
 PROTOCOL_FILE = "protocol.json"
 ALL_BUT_LAST = "all_but_last"
@@ -55,8 +56,9 @@ DATASET_ALIASES = {"inhouse": "inhouse_datasets"}
 
 
 def canonical_dataset(name: str) -> str:
-    """The dataset's folder name (``inhouse`` is accepted for ``inhouse_datasets``)."""
-    return DATASET_ALIASES.get(name, name)
+    """The dataset's folder name (``inhouse`` is accepted for ``inhouse_datasets``); a name
+    that is not a plain folder name (``../x``) is refused."""
+    return path_component(DATASET_ALIASES.get(name, name), "dataset")
 
 
 @dataclass(frozen=True)
@@ -151,11 +153,16 @@ def load_protocol_file(path: str | os.PathLike) -> DatasetProtocol:
     path = Path(path)
     d = read_json(path)
     try:
-        name = d["dataset"]
+        name = path_component(d["dataset"], "dataset", path)
         layout = DatasetLayout(
             name,
-            FolderSpec(d["train"]["folder"], d["train"]["csv"]),
-            FolderSpec(d["test"]["folder"], d["test"]["csv"]),
+            *(
+                FolderSpec(
+                    path_component(d[part]["folder"], f"{part}.folder", path),
+                    path_component(d[part]["csv"], f"{part}.csv", path),
+                )
+                for part in ("train", "test")
+            ),
         )
         regions = _regions_from_json(d.get("regions", []), str(path))
         training = tuple(
@@ -185,6 +192,8 @@ def load_protocol_file(path: str | os.PathLike) -> DatasetProtocol:
     run_lists = [(t.name, t.sources[0].runs) for t in training] + [(t.name, t.runs) for t in tests]
     for what, runs in run_lists:
         for r in runs if runs != ALL_BUT_LAST else ():
+            if isinstance(r, str):
+                path_component(r, f"{what}: run", path)
             if isinstance(r, str) and not (path.parent / r).is_dir():
                 raise InputError(f"{path}: {what!r} names unknown run {r!r} (no {path.parent / r})")
     return DatasetProtocol(layout, training, tests)

@@ -52,6 +52,7 @@ from transloc3d.data.benchmark.layout import (  # noqa: F401
 )
 from transloc3d.errors import InputError, MissingFileError
 from transloc3d.utils.io import atomic_path
+from transloc3d.utils.paths import inside
 
 # Bump whenever tuple or test-set generation changes in a way that alters its output.
 GENERATOR_VERSION = "1"
@@ -644,10 +645,28 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return super().find_class(module, name)
 
 
-def read_classic_pickle(path: str | os.PathLike):
-    """Load a classic pickle written by this module (only plain data and numpy arrays load)."""
+def read_classic_pickle(path: str | os.PathLike, root: str | os.PathLike | None = None):
+    """Load a classic pickle written by this module (only plain data and numpy arrays load).
+    With ``root``, every submap it names (its ``query`` entries) must be a relative path that
+    resolves inside ``root``: one that leads out is refused naming the entry."""
     data = Path(path).read_bytes()
     try:
-        return _RestrictedUnpickler(io.BytesIO(data)).load()
+        loaded = _RestrictedUnpickler(io.BytesIO(data)).load()
     except pickle.UnpicklingError as exc:
         raise InputError(f"{path}: {exc}") from exc
+    if root is not None:
+        for key, file in _query_entries(loaded):
+            if not isinstance(file, str) or Path(file).is_absolute():
+                raise InputError(f"{path}: entry {key}: query {file!r} is not a relative path")
+            inside(root, Path(root) / file, f"{path}: entry {key}: query")
+    return loaded
+
+
+def _query_entries(data, key=""):
+    """(key, value) of every ``query`` field in the nested dicts and lists of a pickle."""
+    items = data.items() if isinstance(data, dict) else enumerate(data)
+    for k, v in items if isinstance(data, (dict, list)) else ():
+        if k == "query":
+            yield key, v
+        elif isinstance(v, (dict, list)):
+            yield from _query_entries(v, f"{key}/{k}" if key else str(k))

@@ -54,12 +54,63 @@ def read_kitti_scan(path: str | os.PathLike) -> np.ndarray:
     return keep_returns(xyz, path)
 
 
+def _pcd_data_points(path: Path, raw: bytes) -> tuple[int, int]:
+    """(points the header claims, points the data holds) of a PCD file: a header and data that
+    disagree (a file cut short, or a wrong POINTS) must not pass for a shorter scan."""
+    end = raw.find(b"\nDATA ")
+    if end < 0:
+        raise InputError(f"{path}: not a PCD file (no DATA line)")
+    stop = raw.find(b"\n", end + 1)
+    stop = len(raw) if stop < 0 else stop + 1
+    header: dict[str, list[str]] = {}
+    for line in raw[:stop].decode("ascii", "replace").splitlines():
+        parts = line.split()
+        if parts and not parts[0].startswith("#"):
+            header[parts[0].upper()] = parts[1:]
+    try:
+        claimed = (
+            int(header["POINTS"][0])
+            if "POINTS" in header
+            else (int(header["WIDTH"][0]) * int(header["HEIGHT"][0]))
+        )
+        counts = [int(c) for c in header.get("COUNT", ["1"] * len(header["SIZE"]))]
+        row = sum(int(z) * c for z, c in zip(header["SIZE"], counts, strict=True))
+        kind = header["DATA"][0].lower()
+    except (KeyError, IndexError, ValueError) as exc:
+        raise InputError(f"{path}: malformed PCD header ({exc})") from None
+    data = raw[stop:]
+    if kind == "ascii":
+        return claimed, sum(1 for line in data.splitlines() if line.strip())
+    if kind == "binary":
+        extra = len(data) - claimed * row
+        held = len(data) // row if row else 0
+        return claimed, claimed if 0 <= extra <= 1 and data[
+            claimed * row :
+        ].strip() == b"" else held
+    if kind == "binary_compressed":
+        if len(data) < 8:
+            return claimed, 0
+        compressed, uncompressed = np.frombuffer(data[:8], "<u4")
+        if len(data) - 8 < compressed:
+            return claimed, 0
+        return claimed, int(uncompressed) // row if row else 0
+    raise InputError(f"{path}: unknown PCD DATA {kind!r}")
+
+
 def read_pcd(path: str | os.PathLike) -> np.ndarray:
-    """x, y, z of a PCD file (DATA ascii, binary or binary_compressed) as (n, 3) float64."""
+    """x, y, z of a PCD file (DATA ascii, binary or binary_compressed) as (n, 3) float64. A
+    header whose point count differs from what the data holds is refused, with both counts."""
     from pypcd4 import PointCloud
 
+    path = Path(path)
+    claimed, held = _pcd_data_points(path, path.read_bytes())
+    if claimed != held:
+        raise InputError(
+            f"{path}: the PCD header claims {claimed} points, the data holds {held} "
+            f"({'cut short' if held < claimed else 'more than the header says'})"
+        )
     try:
-        cloud = PointCloud.from_path(Path(path))
+        cloud = PointCloud.from_path(path)
     except Exception as exc:  # pypcd4 raises several types; the file name is what the user needs
         raise InputError(f"{path}: cannot read PCD: {exc}") from exc
     missing = [a for a in "xyz" if a not in cloud.fields]
@@ -98,7 +149,7 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"{path}: not a PLY file")
     body = raw.index(b"\n", end) + 1
     lines = raw[:end].decode("ascii", "replace").splitlines()
-    fmt, n, props, in_vertex, first = None, 0, [], False, None
+    fmt, n, props, in_vertex, first, elements = None, 0, [], False, None, 0
     for line in lines:
         parts = line.split()
         if not parts:
@@ -108,6 +159,7 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
         elif parts[0] == "element":
             in_vertex = parts[1] == "vertex"
             first = first or parts[1]
+            elements += 1
             if in_vertex:
                 n = int(parts[2])
         elif parts[0] == "property" and in_vertex:
@@ -118,16 +170,27 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
             props.append((parts[2], _PLY_TYPES[parts[1]]))
     if first != "vertex" or not {"x", "y", "z"} <= {p for p, _ in props}:
         raise InputError(f"{path}: PLY needs a first element 'vertex' with x, y, z")
+    only_vertices = elements == 1  # then the data holds vertices and nothing else
     names = [p for p, _ in props]
     if fmt == "ascii":
-        rows = np.loadtxt(raw[body:].decode().splitlines()[:n], ndmin=2)
+        data = [line for line in raw[body:].decode().splitlines() if line.strip()]
+        if len(data) < n or (only_vertices and len(data) > n):
+            raise InputError(
+                f"{path}: the PLY header claims {n} vertices, the data holds {len(data)}"
+            )
+        rows = np.loadtxt(data[:n], ndmin=2)
         return keep_returns(rows[:, [names.index(a) for a in "xyz"]].astype(np.float64), path)
     order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
     if order is None:
         raise InputError(f"{path}: unknown PLY format {fmt!r}")
     dtype = np.dtype([(p, order + t) for p, t in props])
-    if len(raw) - body < n * dtype.itemsize:
-        raise InputError(f"{path}: truncated PLY: {n} vertices need {n * dtype.itemsize} bytes")
+    if len(raw) - body < n * dtype.itemsize or (
+        only_vertices and (len(raw) - body) // dtype.itemsize > n
+    ):
+        raise InputError(
+            f"{path}: the PLY header claims {n} vertices ({n * dtype.itemsize} bytes), the data "
+            f"holds {(len(raw) - body) // dtype.itemsize} ({len(raw) - body} bytes)"
+        )
     rec = np.frombuffer(raw, dtype=dtype, count=n, offset=body)
     return keep_returns(np.stack([rec[a] for a in "xyz"], 1).astype(np.float64), path)
 

@@ -55,7 +55,8 @@ from transloc3d.data.lidar.sequence_file import (
     write_sequence_info,
 )
 from transloc3d.errors import InputError, MissingFileError
-from transloc3d.utils.io import atomic_dir
+from transloc3d.utils.io import atomic_dir, check_replaceable
+from transloc3d.utils.paths import path_component
 
 __all__ = [
     "FORMATS",
@@ -527,11 +528,12 @@ def prepare_sequence(
     from transloc3d.data.benchmark.protocol import write_protocol_file
 
     cfg = cfg or SequenceConfig()
-    if not run or run.startswith(".") or Path(run).name != run:
-        raise InputError(f"--run: {run!r} is not a folder name")
+    path_component(run, "--run")
+    path_component(dataset, "--dataset")
     layout = sequence_layout(dataset, cfg)
     out = Path(out)
     info = _check_dataset(out, dataset, cfg, layout)
+    check_replaceable(out / dataset / run, {layout.test.folder, layout.test.csv}, "a prepared run")
     pre = cfg.preprocess()
     seq = load_sequence(fmt, scans, poses, calib, times, **load_options)
     try:

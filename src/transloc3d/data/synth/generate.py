@@ -27,7 +27,7 @@ from transloc3d.data.benchmark.protocol import ALL_BUT_LAST, Region, write_proto
 from transloc3d.data.synth.city import LANE, CityConfig, build_city, densify_route, run_world
 from transloc3d.data.synth.sensor import Scene, SensorConfig, cast_chunk
 from transloc3d.errors import InputError, MissingFileError
-from transloc3d.utils.io import atomic_dir, atomic_write_text
+from transloc3d.utils.io import atomic_dir, atomic_write_text, check_replaceable
 
 SYNTH_VERSION = "1"
 POINTS = 4096
@@ -317,6 +317,7 @@ def generate(
     names = run_names(cfg)
     test_names = names if not cfg.test_runs else names[:: max(1, len(names) // cfg.test_runs)]
     test_names = test_names[: cfg.test_runs or None]
+    check_replaceable(out / cfg.name, _written_by_synth(out / cfg.name), "a synthetic dataset")
     with atomic_dir(out / cfg.name) as tmp:
         jobs = [(cfg, k, tmp) for k in range(cfg.runs)]
         if workers > 1 and cfg.runs > 1:
@@ -349,6 +350,22 @@ def generate(
         }
         atomic_write_text(tmp / "synth.json", json.dumps(meta, indent=2) + "\n")
     return SynthResult(out, cfg, stats, seconds)
+
+
+def _written_by_synth(dataset_dir: Path) -> set[str]:
+    """The entries of a dataset folder that an earlier ``generate`` wrote, as its synth.json
+    (the marker of a dataset this tool made) lists them; none without a marker."""
+    meta = dataset_dir / "synth.json"
+    if not meta.is_file():
+        return set()
+    try:
+        doc = json.loads(meta.read_text())
+        runs = (
+            {r["name"] for r in doc["runs"]} if doc.get("generator") == "transloc3d.synth" else ()
+        )
+    except (ValueError, KeyError, TypeError):
+        return set()
+    return {"synth.json", PROTOCOL_FILE, *runs} if runs else set()
 
 
 def _progress(it, total: int, show: bool) -> list[RunStats]:
