@@ -519,6 +519,7 @@ class PlaceIndex:
             header = IndexHeader(**head)
         except TypeError as exc:
             raise PlaceIndexError(f"{path}: malformed index header ({exc})") from None
+        _check_header_types(header, path)
         blob, pos, meta = arrays["index"], arrays["positions"], arrays["metadata"]
         if blob.dtype != np.uint8 or meta.dtype != np.uint8 or pos.dtype != np.float64:
             raise PlaceIndexError(f"{path}: index arrays have unexpected types (corrupt?)")
@@ -542,22 +543,29 @@ class PlaceIndex:
         except (TypeError, ValueError) as exc:
             raise PlaceIndexError(f"{path}: malformed index header ({exc})") from None
         out.path = path
-        metas = json.loads(meta.tobytes().decode())
-        if header.count and len(blob):
-            faiss = _faiss()
-            out._index = faiss.deserialize_index(blob)
-            out._apply_search_params()
-            if out._index.d != header.descriptor_size or out._index.ntotal != header.count:
-                raise PlaceIndexError(
-                    f"{path}: faiss index of {out._index.ntotal} x {out._index.d} but the header "
-                    f"says {header.count} x {header.descriptor_size}"
-                )
-        if len(pos) != header.count or len(metas) != header.count:
+        count = header.count
+        if pos.ndim != 2 or pos.shape != (count, header.position_dims):
             raise PlaceIndexError(
-                f"{path}: {header.count} entries, {len(pos)} positions, {len(metas)} metadata"
+                f"{path}: positions of shape {pos.shape}, the header says "
+                f"({count}, {header.position_dims})"
             )
-        out.positions = pos.reshape(header.count, header.position_dims)
-        out.metadata = [EntryMeta.from_value(m) for m in metas]
+        if not np.isfinite(pos).all():
+            raise PlaceIndexError(f"{path}: non-finite positions")
+        out.positions = pos
+        out.metadata = _read_metadata(meta, count, path)
+        if count == 0:
+            if len(blob):
+                raise PlaceIndexError(
+                    f"{path}: an index of 0 entries with {len(blob)} bytes of data"
+                )
+            return out
+        _check_faiss_blob(blob, header, path)
+        try:
+            out._index = _faiss().deserialize_index(blob)
+        except RuntimeError as exc:  # faiss's own checks of what it reads
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise PlaceIndexError(f"{path}: faiss cannot read the index ({first})") from None
+        out._apply_search_params()
         return out
 
     # --- devices ------------------------------------------------------------------------------
@@ -576,6 +584,87 @@ class PlaceIndex:
             self._gpu_res = faiss.StandardGpuResources()
             self._index = faiss.index_cpu_to_gpu(self._gpu_res, device, self._index)
         return self
+
+
+#: The types of the header's fields (a crafted file must not reach faiss or numpy with others).
+_HEADER_TYPES = {
+    "model_hash": str,
+    "checkpoint_hash": str,
+    "descriptor_size": int,
+    "kind": str,
+    "params": dict,
+    "preprocess": (dict, type(None)),
+    "position_dims": int,
+    "count": int,
+    "model_config": (dict, type(None)),
+    "match_threshold": (int, float, type(None)),
+    "match_threshold_source": str,
+    "payload_sha256": str,
+}
+#: faiss's four-character code of each kind's serialised index.
+_FOURCC = {"flat": b"IxF2", "ivf": b"IwFl", "hnsw": b"IHNf"}
+#: faiss's index header: fourcc, d (int32), ntotal (int64), two int64, is_trained, metric.
+_FAISS_HEADER = 4 + 4 + 8 + 8 + 8 + 1 + 4
+
+
+def _check_header_types(header: IndexHeader, path: Path) -> None:
+    for name, types in _HEADER_TYPES.items():
+        value = getattr(header, name)
+        if not isinstance(value, types) or isinstance(value, bool):
+            raise PlaceIndexError(
+                f"{path}: malformed index header: {name} = {value!r} ({type(value).__name__})"
+            )
+    for name in ("descriptor_size", "position_dims"):
+        if getattr(header, name) < 1:
+            raise PlaceIndexError(f"{path}: malformed index header: {name} must be positive")
+    if header.count < 0 or header.kind not in KINDS:
+        raise PlaceIndexError(
+            f"{path}: malformed index header: count {header.count}, kind {header.kind!r}"
+        )
+
+
+def _read_metadata(meta: np.ndarray, count: int, path: Path) -> list[EntryMeta]:
+    """The per-entry metadata: a JSON list of ``count`` objects, each refused naming it."""
+    try:
+        metas = json.loads(meta.tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PlaceIndexError(f"{path}: unreadable metadata ({exc})") from None
+    if not isinstance(metas, list) or len(metas) != count:
+        n = len(metas) if isinstance(metas, list) else type(metas).__name__
+        raise PlaceIndexError(f"{path}: metadata of {n} entries, the header says {count}")
+    out = []
+    for i, m in enumerate(metas):
+        bad = not isinstance(m, dict) or not isinstance(m.get("extra", {}), dict)
+        bad = bad or not isinstance(m.get("run", ""), str) or not isinstance(m.get("file", ""), str)
+        ts = m.get("timestamp") if isinstance(m, dict) else None
+        if bad or not (ts is None or (isinstance(ts, int) and not isinstance(ts, bool))):
+            raise PlaceIndexError(f"{path}: metadata of entry {i} is malformed: {str(m)[:80]}")
+        out.append(EntryMeta.from_value(m))
+    return out
+
+
+def _check_faiss_blob(blob: np.ndarray, header: IndexHeader, path: Path) -> None:
+    """The faiss bytes must be an index of the header's kind, size and count before faiss
+    reads them (for ``flat``, whose layout is fixed, their exact length too)."""
+    raw = blob.tobytes()
+    if blob.ndim != 1 or len(raw) < _FAISS_HEADER:
+        raise PlaceIndexError(f"{path}: the faiss part has {len(raw)} bytes: not an index")
+    if raw[:4] != _FOURCC[header.kind]:
+        raise PlaceIndexError(
+            f"{path}: the faiss part is a {raw[:4]!r} index, the header says {header.kind}"
+        )
+    d = int(np.frombuffer(raw[4:8], "<i4")[0])
+    ntotal = int(np.frombuffer(raw[8:16], "<i8")[0])
+    if (d, ntotal) != (header.descriptor_size, header.count):
+        raise PlaceIndexError(
+            f"{path}: faiss index of {ntotal} x {d} but the header says {header.count} x "
+            f"{header.descriptor_size}"
+        )
+    expected = _FAISS_HEADER + 8 + 4 * d * ntotal
+    if header.kind == "flat" and len(raw) != expected:
+        raise PlaceIndexError(
+            f"{path}: a flat index of {ntotal} x {d} is {expected} bytes, not {len(raw)}"
+        )
 
 
 def _check_threshold(value) -> float:
