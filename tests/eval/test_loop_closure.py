@@ -188,3 +188,20 @@ def test_cli_loop_closure_saves_its_threshold_in_an_index(tmp_path, cli_main, ca
     assert cli_main([*build, "--out", str(other_index), "--quiet"]) == 0
     assert cli_main([*lc, "--save-threshold", str(other_index)]) == 2
     assert "distances of different weights are not comparable" in capsys.readouterr().err
+
+
+def test_a_sequence_shorter_than_the_window_is_refused_before_any_scan_is_embedded(
+    tmp_path, cli_main, capsys, monkeypatch
+):
+    run_dir, _, times = prepare_street_sequence(tmp_path, cli_main)  # 60 s of scans
+    ckpt = make_checkpoint(tmp_path / "m.pt")
+    capsys.readouterr()
+
+    def never(*args, **kwargs):
+        raise AssertionError("embedded before the check")
+
+    monkeypatch.setattr("transloc3d.eval.descriptors.embed_files", never)
+    args = ["loop-closure", "--checkpoint", str(ckpt), "--sequence", str(run_dir), "--quiet"]
+    assert cli_main([*args, "--time-window", "90"]) == 2
+    err = capsys.readouterr().err
+    assert f"{run_dir}: no scan has a scan at least 90 s older (13 scans over 60.0 s)" in err

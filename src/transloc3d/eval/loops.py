@@ -302,6 +302,13 @@ def evaluate_loop_closure(
 
     ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else read_checkpoint(checkpoint)
     seq = load_prepared_sequence(sequence)
+    params = params or LoopClosureParams()
+    times = seq.timestamps_us / 1e6
+    if times[-1] - times[0] < params.time_window_s:  # before any scan is embedded
+        raise InputError(
+            f"{seq.path}: no scan has a scan at least {params.time_window_s:g} s older "
+            f"({len(times)} scans over {times[-1] - times[0]:.1f} s): nothing to query"
+        )
     model = ckpt.build_model(device)
     desc = embed_files(model, seq.root, seq.files, batch_size, progress, desc="loop closure")
     try:

@@ -202,3 +202,20 @@ def test_kitti_scans_pair_with_the_pose_row_of_their_frame_number(tmp_path, cli_
     (root / "velodyne" / "000016.bin").write_bytes((root / "velodyne" / "000015.bin").read_bytes())
     assert cli_main([*argv[:-3], "--out", str(tmp_path / "o2"), "--run", "k2"]) == 2
     assert "16 rows, but scan 000016.bin is frame 16" in capsys.readouterr().err
+
+
+def test_times_that_are_frame_numbers_are_noted(tmp_path, cli_main, capsys):
+    """KISS-ICP writes 0, 1, 2, ... as TUM times when it has no scan times: 1 Hz."""
+    poses, _ = _walk(10, step=0.2)
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for k in range(10):
+        write_pcd(folder / f"full{k}.pcd", _scan(k))
+    lines = tum_lines(range(10), poses).splitlines()  # the times column: 0, 1, 2, ...
+    (tmp_path / "kiss.tum").write_text(
+        "".join(f"{k}.0000 {line.split(' ', 1)[1]}\n" for k, line in enumerate(lines))
+    )
+    assert cli_main(_argv(folder, tmp_path / "kiss.tum", tmp_path / "out")) == 0
+    out = capsys.readouterr().out
+    assert "the scan times imply 1 Hz (a median 1 s between scans)" in out
+    assert "are the times frame numbers" in out

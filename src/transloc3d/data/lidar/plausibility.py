@@ -36,6 +36,8 @@ SAMPLE_SCANS = 12
 MIN_MOTION, MIN_SCANS_MOVING = 1.0, 10
 
 HINT_METRES = "poses must be in metres (millimetres? divide the positions by 1000)"
+#: Scan rates (Hz) of rotating and solid-state LiDARs; times implying others are noted.
+RATE_RANGE = (2.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,24 @@ def check_speed(xyz: np.ndarray, times_s: np.ndarray, where: str) -> None:
             f"(fastest {speed.max():.4g} m/s, {len(xyz)} scans over {times_s[-1] - times_s[0]:.4g}"
             f" s); {HINT_METRES}"
         )
+
+
+def check_rate(times_s: np.ndarray, where: str) -> list[str]:
+    """A note when the scan times imply a rate no LiDAR scans at (``RATE_RANGE``): times that
+    are frame numbers (0, 1, 2, ...: 1 Hz) would make loop closure's 30 s window 30 frames."""
+    dt = np.diff(times_s)
+    dt = dt[dt > 0]
+    if not len(dt):
+        return []
+    rate = 1.0 / float(np.median(dt))
+    low, high = RATE_RANGE
+    if low <= rate <= high:
+        return []
+    return [
+        f"{where}: the scan times imply {rate:.3g} Hz (a median {1 / rate:.4g} s between scans), "
+        f"where LiDARs scan at {low:g}-{high:g} Hz: are the times frame numbers, or in other "
+        "units? Loop closure's time window and the speed check read them as seconds"
+    ]
 
 
 def check_motion(xyz: np.ndarray, where: str) -> list[str]:

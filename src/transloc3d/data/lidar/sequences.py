@@ -40,7 +40,13 @@ from transloc3d.data.lidar.frames import (
     relative_transform,
     scan_to_frame,
 )
-from transloc3d.data.lidar.plausibility import check_motion, check_scans, check_speed, sample_scans
+from transloc3d.data.lidar.plausibility import (
+    check_motion,
+    check_rate,
+    check_scans,
+    check_speed,
+    sample_scans,
+)
 from transloc3d.data.lidar.preprocess import (
     EmptySubmapError,
     SparseSubmapError,
@@ -370,6 +376,7 @@ def _check_plausible(seq: LoadedSequence, where: str) -> None:
     """The checks of ``transloc3d.data.lidar.plausibility``; notes go to ``seq.notes``."""
     xyz = seq.mats[:, :3, 3]
     if not seq.times_assumed:
+        seq.notes += check_rate(seq.stamps_us / 1e6, where)
         check_speed(xyz, seq.stamps_us / 1e6, where)
     seq.notes += check_motion(xyz, where)
     sample = sample_scans(seq.read, seq.mats, seq.alternatives)
