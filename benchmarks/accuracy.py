@@ -112,7 +112,7 @@ def train_run(
     a study restarted with fewer ``--jobs`` gives its unfinished run the cores the finished ones
     left (a run started as one of two keeps ``threads=1`` in its config otherwise).
     """
-    from transloc3d.train.trainer import run_progress
+    from transloc3d.train.run_folder import run_progress
 
     share = [] if threads is None else [f"threads={threads}"]
     progress = run_progress(run)
@@ -139,7 +139,7 @@ def evaluate_run(run: Path, root: Path, dataset: str, device: str) -> dict:
     (and whether validation.patience ended them), wall seconds."""
     from transloc3d.eval.evaluate import evaluate_checkpoints
     from transloc3d.train.log import read_run_log
-    from transloc3d.train.trainer import run_progress
+    from transloc3d.train.run_folder import run_progress
 
     ev = evaluate_checkpoints([run / "best.pt", run / "init.pt"], root, [dataset], device=device)
     progress = run_progress(run)

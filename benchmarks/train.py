@@ -6,9 +6,10 @@ Drives the real :class:`transloc3d.train.trainer.Trainer`, built from a config o
 root ``--root`` (a ``transloc3d synth`` preset; the script generates nothing): the dataset's own
 training setting, no validation (``validation.every_epochs=0``, so every run trains), the
 default data-loader workers (``data.workers``), ``threads`` torch threads, the paper's model
-configs. For each model it times real steps (``Trainer._step`` on the batches of
-``Trainer._loader``, prefetching worker included) at batches 32, 64 and 128, and at 256 with
-multi-staged backpropagation (chunks of 32), after warm-up steps. Each step's time is split as
+configs. For each model it times real steps (``Trainer.train_step`` on the batches of
+``Trainer.load_batches``, the run's own DataLoader, prefetching worker included) at batches 32,
+64 and 128, and at 256 with multi-staged backpropagation (chunks of 32), after warm-up steps.
+Each step's time is split as
 
     wait       the wait for the loader's next batch (reading + augmentation in the worker,
                as far as prefetching does not hide it)
@@ -226,20 +227,17 @@ def run_steps(trainer: Trainer, batches: list[np.ndarray], warmup: int, profile:
     if profile:
         batches = [*batches, batches[-1]]
     with CollateTimer(trainer.device) as timer:
-        t_wait = time.perf_counter()
-        for k, sb in enumerate(trainer._loader(batches, 0, 0)):
-            waited = time.perf_counter() - t_wait
+        for k, (sb, waited) in enumerate(trainer.load_batches(batches, 0)):
             if profile and k == len(batches) - 1:
                 # Profiled apart from the timed steps: the profiler slows small operators.
                 with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as p:
-                    trainer._step(sb, waited)
+                    trainer.train_step(sb, waited)
                 split = profile_split(p)
                 break
             timer.calls.clear()
             t_call = time.perf_counter()
-            rec = trainer._step(sb, waited)
+            rec = trainer.train_step(sb, waited)
             times = split_times(rec, waited, t_call, list(timer.calls))
-            trainer.state.step += 1
             if k == 0:
                 first_wait = waited
             if k >= warmup:
@@ -249,7 +247,6 @@ def run_steps(trainer: Trainer, batches: list[np.ndarray], warmup: int, profile:
                 f"{times['total']:.2f} s  "
                 + " ".join(f"{p} {times[p]:.3f}" for p in PARTS if times[p] >= 5e-4)
             )
-            t_wait = time.perf_counter()
     return steps, first_wait, split
 
 
@@ -343,9 +340,7 @@ def bench_row(args, model: str, batch: int, multistage: bool, chunk: int, warmup
         "network_gflop_per_s": med(
             [factor * f / s / 1e9 for f, s in zip(flops, net_s, strict=True)]
         ),
-        "active_share": float(
-            np.mean([r.active / r.triplets if r.triplets else 0.0 for r in recs])
-        ),
+        "active_share": float(np.mean([r.active_share for r in recs])),
         "profile": split and (split | {"gflop_per_step": factor * float(np.mean(flops)) / 1e9}),
     }
 
@@ -373,11 +368,11 @@ def memory_row(args, model: str, batch: int, multistage: bool, chunk: int) -> fl
         warmup = row_warmup(args, multistage)
         batches, _ = step_batches(trainer, batch, warmup + 1)
         mib = None
-        for k, sb in enumerate(trainer._loader(batches, 0, 0)):
+        for k, (sb, _) in enumerate(trainer.load_batches(batches, 0)):
             if k < warmup:
-                trainer._step(sb, 0.0)
+                trainer.train_step(sb)
             else:
-                mib = peak_memory_mib(lambda sb=sb: trainer._step(sb, 0.0), device)
+                mib = peak_memory_mib(lambda sb=sb: trainer.train_step(sb), device)
     return mib
 
 

@@ -145,23 +145,23 @@ def test_train_run_gives_new_and_resumed_runs_their_threads(tmp_path, monkeypatc
     the threads of that study, not the ones in its config; a finished run is kept."""
     import subprocess
 
-    from transloc3d.train import trainer
+    from transloc3d.train import run_folder
 
     commands, progress = [], {}
     monkeypatch.setattr(subprocess, "run", lambda cmd, check: commands.append(cmd[3:]))
-    monkeypatch.setattr(trainer, "run_progress", lambda run: progress.get(run.name))
+    monkeypatch.setattr(run_folder, "run_progress", lambda run: progress.get(run.name))
     recipe, root, run = tmp_path / "r.yaml", tmp_path / "data", tmp_path / "seed0"
     accuracy.train_run(recipe, root, run, ["model.arf=false"], 0, "cpu", threads=1)
     assert commands.pop() == [
         "train", "--config", str(recipe), "--root", str(root), "--out", str(run),
         "model.arf=false", "seed=0", "threads=1", "--device", "cpu", "--no-progress",
     ]  # fmt: skip
-    progress["seed0"] = trainer.RunProgress(epochs=3, planned=40, converged=False)
+    progress["seed0"] = run_folder.RunProgress(epochs=3, planned=40, converged=False)
     accuracy.train_run(recipe, root, run, ["model.arf=false"], 0, "cpu", threads=2)
     assert commands.pop() == [
         "train", "--resume", str(run), "threads=2", "--device", "cpu", "--no-progress",
     ]  # fmt: skip
-    progress["seed0"] = trainer.RunProgress(epochs=40, planned=40, converged=False)
+    progress["seed0"] = run_folder.RunProgress(epochs=40, planned=40, converged=False)
     (run / "best.pt").parent.mkdir(parents=True, exist_ok=True)
     (run / "best.pt").write_bytes(b"")
     accuracy.train_run(recipe, root, run, [], 0, "cpu", threads=2)

@@ -70,6 +70,7 @@ LAZY_PACKAGES = (
     "transloc3d.data.benchmark",
     "transloc3d.data.lidar",
     "transloc3d.viz",
+    "transloc3d.train",
 )
 
 

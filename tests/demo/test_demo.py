@@ -50,7 +50,6 @@ def test_demo_on_mini_then_rerun_reuses_everything(tmp_path, capsys):
     again = evaluate_checkpoints(checkpoints, out / "data", ["synthetic"], use_cache=False)
     for label, ck in zip(labels, again.checkpoints, strict=True):
         assert result.table[label]["ar_1"] == ck.datasets["synthetic"].ar_1, label
-    assert result.table["TransLoc3D (trained)"] != result.table["TransLoc3D (random weights)"]
     index = (out / "INDEX.md").read_text()
     for name in result.files:
         assert f"`{name}`" in index

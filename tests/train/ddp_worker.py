@@ -20,9 +20,8 @@ def one_step(rank: int, world: int, port: int, cfg, out_dir: str, result: str) -
             LOCAL_RANK=str(rank),
         )
     trainer = Trainer(cfg, out_dir, progress=False)
-    batches = trainer.sampler.epoch_batches(0)
-    sb = next(iter(trainer._loader(batches, 0, 0)))
-    rec = trainer._step(sb, 0.0)
+    sb, _ = next(trainer.load_batches(trainer.epoch_batches(0), 0))
+    rec = trainer.train_step(sb)
     grads = {n: p.grad.detach().clone() for n, p in trainer.net.named_parameters()}
     if rank == 0:
         torch.save({"loss": rec.loss, "grads": grads, "batch": len(sb.indices)}, result)

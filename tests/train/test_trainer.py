@@ -81,7 +81,7 @@ def test_patience_ends_the_run_when_validation_stops_improving(tiny_root, tmp_pa
     """Validation scores scripted: the best at epoch 2, then two without a new best (one a tie):
     with patience 2 the run ends after epoch 4 of 8, converged, and stays ended on a resume with
     the same config; a resume with another patience follows that one."""
-    from transloc3d.train.trainer import run_progress
+    from transloc3d.train.run_folder import run_progress
 
     scores = iter([10.0, 20.0, 30.0, 25.0, 30.0, 99.0, 99.0, 99.0, 99.0])
     monkeypatch.setattr(Trainer, "validate", lambda self: {"ar_1": next(scores), "ar_1pct": 0.0})

@@ -36,7 +36,8 @@ def register(subparsers) -> None:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from transloc3d.train.config import load_train_config
-    from transloc3d.train.trainer import Trainer, resume_config
+    from transloc3d.train.run_folder import resume_config
+    from transloc3d.train.trainer import Trainer
 
     extra = list(args.overrides)
     if args.device:

@@ -112,7 +112,8 @@ def shortened_schedule(schedule: dict, epochs: int) -> dict:
 
 def _train(out, root, model, epochs, device, progress, preset):
     from transloc3d.train.config import config_from_mapping
-    from transloc3d.train.trainer import Trainer, run_progress
+    from transloc3d.train.run_folder import run_progress
+    from transloc3d.train.trainer import Trainer
 
     recipe, path = demo_recipe()
     recipe["model"] = {"name": model}

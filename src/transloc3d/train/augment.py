@@ -1,4 +1,4 @@
-"""Training augmentations of SPEC §3 on torch tensors, each seeded by a ``torch.Generator``.
+"""The paper's training augmentations on torch tensors, each seeded by a ``torch.Generator``.
 
 Per cloud, (n, 3) -> (m, 3), in this order: jitter, random point removal, translation, random
 cuboid erasing. Per batch, a list of clouds, one draw for the whole batch (as the reference applies
@@ -20,8 +20,8 @@ def _uniform(g: Generator, lo: float, hi: float) -> float:
 
 
 def jitter(pts: torch.Tensor, g: Generator = None, sigma=0.001, clip=0.002) -> torch.Tensor:
-    """Add N(0, sigma) noise clipped to +-clip to every coordinate (the reference's jitter is a
-    no-op by a bug; we apply it, SPEC §6)."""
+    """Add N(0, sigma) noise clipped to +-clip to every coordinate (the reference code's jitter
+    is a no-op by a bug; here it is applied)."""
     noise = torch.randn(pts.shape, generator=g, dtype=pts.dtype, device=pts.device) * sigma
     return pts + noise.clamp_(-clip, clip)
 

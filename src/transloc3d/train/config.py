@@ -1,6 +1,6 @@
 """The typed training config: one dataclass per part of the recipe, YAML on disk.
 
-The defaults are the paper's baseline recipe (SPEC §3): batch-hard swap triplet loss (margin
+The defaults are the baseline recipe of the TransLoc3D paper: batch-hard swap triplet loss (margin
 0.2) on positives < 10 m and negatives > 50 m, batches of anchor/positive pairs from 32 growing
 by 1.4x up to 256 while fewer than 70 % of the triplets are active, Adam at 2e-4 for 200 epochs
 with x0.1 at 80, 120 and 160, the augmentations of ``transloc3d.train.augment``.
@@ -94,7 +94,7 @@ class ScheduleConfig:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """The training augmentations of SPEC §3 (see transloc3d.train.augment)."""
+    """The training augmentations and their parameters (see transloc3d.train.augment)."""
 
     enabled: bool = True
     jitter_sigma: float = 0.001

@@ -1,9 +1,11 @@
-"""Reading a run's ``log.jsonl`` back: the epoch lines and the validations, typed.
+"""The run's ``log.jsonl``: writing it during training, reading it back typed.
 
-The trainer writes the log (``Trainer._log``; the fields are listed in docs/training.md). This
-module is the one reader of it, for the training-curve picture (``transloc3d show training``)
-and the studies under ``benchmarks/``. A resumed run's log has no repeated lines (the trainer
-drops the lines after the checkpoint it resumes from), so each epoch appears once.
+:class:`JsonlLog` writes the log (a callback of the trainer): a line per step, a line per epoch
+and the validation line of the initial weights (the fields are listed in docs/training.md).
+:func:`read_run_log` is the one reader of it, for the training-curve picture (``transloc3d show
+training``) and the studies under ``benchmarks/``. A resumed run's log has no repeated lines
+(:class:`JsonlLog` drops the lines after the checkpoint it resumes from), so each step and each
+epoch appears once. Importing this module needs neither torch nor the models.
 """
 
 from __future__ import annotations
@@ -14,10 +16,84 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from transloc3d.errors import InputError, MissingFileError
+from transloc3d.train.callbacks import Callback, EpochEnd
+from transloc3d.utils.io import atomic_write_text
 
-#: The log's file name in a run folder (the trainer writes it; this module owns the format's
-#: reading, and importing it needs neither torch nor the models).
+#: The log's file name in a run folder.
 LOG_FILE = "log.jsonl"
+
+
+@dataclass
+class StepRecord:
+    """What one step logs: its step line (:meth:`to_dict`) without ``type`` and
+    ``active_share``, which are derived."""
+
+    #: Epoch (from 0), step (from 1, over the run), batch number in the epoch.
+    epoch: int
+    step: int
+    batch: int
+    #: Clouds in the global batch.
+    batch_size: int
+    loss: float
+    #: Triplets mined and those with a non-zero loss.
+    triplets: int
+    active: int
+    #: Mean anchor-positive / anchor-negative descriptor distance of the mined triplets.
+    positive_distance: float
+    negative_distance: float
+    lr: float
+    #: Seconds: data, forward, loss, backward, optimizer and their total.
+    times: dict
+
+    @property
+    def active_share(self) -> float:
+        """The share of the mined triplets that are active (0 without triplets)."""
+        return self.active / self.triplets if self.triplets else 0.0
+
+    def to_dict(self) -> dict:
+        """The step line of log.jsonl (``type`` first, ``active_share`` last)."""
+        return {"type": "step", **self.__dict__, "active_share": self.active_share}
+
+
+class JsonlLog(Callback):
+    """Appends the run's lines to ``path`` (rank 0's callback).
+
+    Writes the validation line of the initial weights, every step's line and every completed
+    epoch's line, each as soon as it is known, one JSON object per line. A resumed run first
+    rewrites the file (atomically) without the lines whose ``step`` is after the checkpoint's:
+    those steps are run again, and the log holds each line once.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    def write(self, record: dict) -> None:
+        """Append ``record`` as one line."""
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+
+    def on_fit_start(self, trainer) -> None:
+        """On a resume, drop the lines after step ``trainer.resumed_from``."""
+        if trainer.resumed_from is not None and self.path.is_file():
+            keep = []
+            for line in self.path.read_text().splitlines():
+                rec = json.loads(line)
+                if rec.get("step", 0) <= trainer.resumed_from:
+                    keep.append(line)
+            atomic_write_text(self.path, "".join(k + "\n" for k in keep))
+
+    def on_initial_validation(self, trainer, record: dict) -> None:
+        """Write the initial validation's line."""
+        self.write(record)
+
+    def on_step_end(self, trainer, record: StepRecord) -> None:
+        """Write the step's line."""
+        self.write(record.to_dict())
+
+    def on_epoch_end(self, trainer, end: EpochEnd | None) -> None:
+        """Write the epoch's line (nothing for an epoch the run stopped in)."""
+        if end is not None:
+            self.write(end.record)
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,7 @@ def _at_least_float32(x: torch.Tensor) -> torch.Tensor:
 
 class TripletMarginLoss:
     """Triplet margin loss on mined triplets, averaged over the triplets with non-zero loss
-    (0 when there are none), L2 distances on the raw embeddings (SPEC §3)."""
+    (0 when there are none), L2 distances on the raw (not normalised) embeddings."""
 
     def __init__(self, margin: float = 0.2, swap: bool = True, miner: str = "batch_hard"):
         self.margin = float(margin)

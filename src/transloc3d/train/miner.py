@@ -1,4 +1,5 @@
-"""Batch-hard mining with positive and negative masks (SPEC §3).
+"""Batch-hard mining with positive and negative masks: per anchor, the farthest positive and
+the nearest negative of the batch.
 
 Why not pytorch-metric-learning: its miners derive positives and negatives from class labels, so
 every pair is one or the other. Here a pair between 10 and 50 m apart is neither (too far to be

@@ -1,4 +1,4 @@
-"""The positive-pair batch sampler and the dynamic batch size rule (SPEC §3).
+"""The positive-pair batch sampler and the paper's dynamic batch size rule.
 
 Each epoch the sampler repeatedly takes a random unused anchor and one of its positives (an
 unused one if there is any) until a batch holds at least ``batch_size`` clouds, so batches are
