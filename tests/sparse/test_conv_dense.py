@@ -7,12 +7,17 @@ import torch
 
 from tests.sparse.helpers import dense_conv, dense_conv_transpose, random_batch
 from transloc3d.sparse import (
+    KernelMap,
     SparseConv3d,
     SparseConvTranspose3d,
     SparseTensor,
+    grid,
+    maps,
+    neighbors,
+    schedule,
+    search,
     sparse_conv,
 )
-from transloc3d.sparse import kernel_map as km
 
 CASES = [
     (k, s, d)
@@ -32,9 +37,9 @@ def test_conv_matches_dense(k, s, d, in_stride, method):
     conv = SparseConv3d(3, 4, k, stride=s, dilation=d).double()
     feats = x.feats.clone().requires_grad_(True)
     out_set, kmap = conv.kernel_map(x)
-    if method == "pairs" and isinstance(kmap, km.NeighborTable):
+    if method == "pairs" and isinstance(kmap, neighbors.NeighborTable):
         # Few input channels: the layer's own map is the dense table; the pairs need theirs.
-        kmap = km.submanifold_map(x.cset, k, d)
+        kmap = maps.submanifold_map(x.cset, k, d)
     y = SparseTensor(out_set, sparse_conv(feats, conv.weight, kmap, method=method))
     assert y.stride == in_stride * s
     if s == 1:
@@ -92,8 +97,8 @@ def test_grid_and_search_builders_agree(k, s, d):
     x = random_batch(seed=5, sizes=(60, 30, 1))
     cset = x.cset
     dst = cset if s == 1 else cset.downsample(s)[0]
-    a = km.build_grid(cset, dst, k, d, cset.stride)
-    b = km.build_search(cset, dst, k, d, d * cset.stride)
+    a = grid.build_grid(cset, dst, k, d, cset.stride)
+    b = search.build_search(cset, dst, k, d, d * cset.stride)
 
     def pairs(m):
         out = set()
@@ -115,10 +120,10 @@ def test_kernel_map_built_once_per_coordinate_set():
     x = random_batch(seed=3).to(torch.float32)
     convs = [SparseConv3d(3, 3, 3) for _ in range(5)]
     ys = [c(x) for c in convs]
-    maps = {id(km.submanifold_map(x.cset, 3, 1))}
-    assert len(maps) == 1
+    ids = {id(maps.submanifold_map(x.cset, 3, 1))}
+    assert len(ids) == 1
     assert all(y.cset is x.cset for y in ys)
-    n_maps = sum(1 for key in x.cset.cache if key[0] == "kmap")
+    n_maps = sum(1 for key in x.cset.cache if isinstance(key, maps.MapKey))
     assert n_maps == 1
     # Two strided convs on the same voxels share the output set (needed for transposed convs).
     a, b = SparseConv3d(3, 3, 2, 2), SparseConv3d(3, 3, 2, 2)
@@ -154,10 +159,10 @@ def test_cuda_matches_cpu(k, s, d):
 @pytest.mark.parametrize("k,s", [(3, 1), (5, 1), (3, 2)])
 def test_search_fallback_matches_dense(monkeypatch, k, s, cin):
     """Coordinate ranges too large for the grid tables fall back to binary search."""
-    monkeypatch.setattr(km, "GRID_BUDGET", 16)
+    monkeypatch.setattr(grid, "GRID_BUDGET", 16)
     x = random_batch(seed=21 + k, channels=cin)
     conv = SparseConv3d(cin, 4, k, stride=s).double()
-    assert km.build_grid(x.cset, x.cset, k, 1, 1) is None
+    assert grid.build_grid(x.cset, x.cset, k, 1, 1) is None
     y = conv(x)
     ref = dense_conv(x, conv.weight.detach(), k, s, 1, y.coords)
     torch.testing.assert_close(y.feats, ref, rtol=1e-6, atol=1e-6)
@@ -167,13 +172,12 @@ def test_search_fallback_matches_dense(monkeypatch, k, s, cin):
 def test_grid_neighbor_table_equals_pairs_map(k, d, in_stride):
     """The windowed table built from the grid lists exactly the pairs of the pairs map."""
     x = random_batch(seed=5 * k + d, stride=in_stride)
-    grid_table = km.submanifold_table(x.cset, k, d)
-    assert isinstance(grid_table, km.GridNeighborTable)
-    pairs_table = km.submanifold_map(x.cset, k, d).neighbor_table(k**3, x.device)
+    grid_table = maps.submanifold_table(x.cset, k, d)
+    assert isinstance(grid_table, neighbors.GridNeighborTable)
+    kmap = maps.submanifold_map(x.cset, k, d)
+    pairs_table = kmap.neighbor_table(k**3, x.device)
     assert torch.equal(grid_table.table, pairs_table.table)
-    assert (
-        grid_table.num_pairs == pairs_table.num_pairs == km.submanifold_map(x.cset, k, d).num_pairs
-    )
+    assert grid_table.num_pairs == pairs_table.num_pairs == kmap.num_pairs
     feats = torch.randn(len(x), 3, dtype=torch.float64)
     torch.testing.assert_close(grid_table.columns(feats), pairs_table.columns(feats))
     cols = torch.randn(len(x), k**3 * 3, dtype=torch.float64)
@@ -210,7 +214,7 @@ def test_small_product_buffers_and_pieces_match_dense(monkeypatch, k, s, grads, 
         monkeypatch.setattr(functional, "PIECE_BYTES", 2 * 4 * 8)
     x = random_batch(seed=17 + k + s, channels=4)
     conv = SparseConv3d(4, 4, k, stride=s).double()
-    out_set, kmap = (x.cset, km.submanifold_map(x.cset, k, 1)) if s == 1 else conv.kernel_map(x)
+    out_set, kmap = (x.cset, maps.submanifold_map(x.cset, k, 1)) if s == 1 else conv.kernel_map(x)
     assert kmap.couples == (s == 1)
     piece = functional._piece_rows(x.feats, 4)
     runs = kmap.schedule(2, functional._chunk_pairs(4), piece)
@@ -218,7 +222,7 @@ def test_small_product_buffers_and_pieces_match_dense(monkeypatch, k, s, grads, 
     if small != "pieces":
         assert len(runs) > 3
     if small != "buffer":  # some group is split into pieces
-        assert any(not step[4] for run in runs for step in run.steps)
+        assert any(not step.first for run in runs for step in run.steps)
     need_x, need_w = grads != "weight", grads != "input"
     feats = x.feats.clone().requires_grad_(need_x)
     weight = conv.weight.detach().clone().requires_grad_(need_w)
@@ -234,7 +238,7 @@ def test_small_product_buffers_and_pieces_match_dense(monkeypatch, k, s, grads, 
 def test_submanifold_maps_pair_each_offset_with_its_mirror():
     x = random_batch(seed=23)
     for k, d in ((3, 1), (5, 2)):
-        kmap = km.submanifold_map(x.cset, k, d)
+        kmap = maps.submanifold_map(x.cset, k, d)
         kv = k**3
         assert kmap.couples and len(kmap.pairs) % 2 == 0
         for (wa, ia, oa), (wb, ib, ob) in zip(kmap.pairs[::2], kmap.pairs[1::2], strict=True):
@@ -249,7 +253,7 @@ def test_submanifold_maps_pair_each_offset_with_its_mirror():
         assert kmap.transposed().couples
     i = torch.arange(3)
     with pytest.raises(ValueError, match="couples"):
-        km.KernelMap([(0, i, i), (1, i[:2], i[:2])], 3, 3, couples=True)
+        KernelMap([(0, i, i), (1, i[:2], i[:2])], 3, 3, couples=True)
 
 
 @pytest.mark.parametrize("k,s", [(3, 3), (5, 5), (4, 4), (3, 2), (5, 3)])
@@ -285,9 +289,9 @@ def _random_engine(trial: int, monkeypatch):
     monkeypatch.setattr(functional, "BATCH_ROWS", pick([0, 1, 3, 8, 512]))
     monkeypatch.setattr(functional, "PRODUCT_BUFFER_BYTES", pick([8 * 4 * 3, 1 << 10, 1 << 27]))
     monkeypatch.setattr(functional, "PIECE_BYTES", pick([2 * 4 * 3, 64 * 4, 1 << 19]))
-    monkeypatch.setattr(km, "COUPLES_PER_STEP", pick([1, 2, 4, 7]))
-    monkeypatch.setattr(km, "CODES_FROM", pick([0, 1 << 21]))
-    monkeypatch.setattr(km, "GRID_BUDGET", pick([1 << 26, 16]))
+    monkeypatch.setattr(schedule, "COUPLES_PER_STEP", pick([1, 2, 4, 7]))
+    monkeypatch.setattr(grid, "CODES_FROM", pick([0, 1 << 21]))
+    monkeypatch.setattr(grid, "GRID_BUDGET", pick([1 << 26, 16]))
     sizes = tuple(int(n) for n in torch.randint(1, 60, (pick([1, 2, 3, 4, 5]),), generator=g))
     return g, pick, sizes
 
@@ -318,7 +322,7 @@ def test_pairs_conv_matches_dense_under_random_schedules(trial, monkeypatch):
     k, d = pick([3, 5]), pick([1, 2])
     x = random_batch(seed=100 + trial, sizes=sizes, box=pick([4, 7, 10]), channels=3)
     weight = torch.randn(k**3, 3, 3, dtype=torch.float64, generator=g)
-    _check_conv(x, weight, km.submanifold_map(x.cset, k, d), "pairs", k, 1, d, x.coords, g)
+    _check_conv(x, weight, maps.submanifold_map(x.cset, k, d), "pairs", k, 1, d, x.coords, g)
 
 
 @pytest.mark.parametrize("trial", range(16))
@@ -333,8 +337,8 @@ def test_convs_match_dense_under_random_configurations(trial, monkeypatch):
     conv = SparseConv3d(c_in, 3, k, stride=s, dilation=d).double()
     out_set, kmap = conv.kernel_map(x)
     method = pick([None, "pairs", "columns"])
-    if method == "pairs" and isinstance(kmap, km.NeighborTable):
-        kmap = km.submanifold_map(x.cset, k, d)
+    if method == "pairs" and isinstance(kmap, neighbors.NeighborTable):
+        kmap = maps.submanifold_map(x.cset, k, d)
     y = _check_conv(x, conv.weight, kmap, method, k, s, d, out_set.coords, g)
     if s > 1 and k >= s:  # conv_transpose3d covers every fine voxel only then
         out = SparseTensor(out_set, y.detach())

@@ -6,22 +6,22 @@ import pytest
 import torch
 
 from tests.sparse.helpers import random_batch
-from transloc3d.sparse import SparseConv3d, SparseTensor
-from transloc3d.sparse import kernel_map as km
+from transloc3d.sparse import SparseConv3d, SparseTensor, grid, maps, schedule, search, sorting
+from transloc3d.sparse.kernel_map import KernelMap
 
 
-def _pairs(kmap: km.KernelMap) -> set[tuple[int, int, int]]:
+def _pairs(kmap: KernelMap) -> set[tuple[int, int, int]]:
     return {(w, int(p), int(q)) for w, i, o in kmap.groups() for p, q in zip(i, o)}
 
 
 @pytest.mark.parametrize("n_rows", [1, 2, 300, 1 << 16, (1 << 16) + 1, 70000])
-@pytest.mark.parametrize("size", [5000, km.NUMPY_SORT_BELOW + 3])
+@pytest.mark.parametrize("size", [5000, sorting.NUMPY_SORT_BELOW + 3])
 def test_stable_argsort_equals_an_int64_stable_sort(n_rows, size):
     # Both the numpy path (small int16 sorts) and torch's radix path, at both key widths.
     g = torch.Generator().manual_seed(n_rows)
     rows = torch.randint(0, n_rows, (size,), generator=g)
     rows[:2] = torch.tensor([0, n_rows - 1])  # both ends of the range
-    order = km.stable_argsort(rows, n_rows)
+    order = sorting.stable_argsort(rows, n_rows)
     assert order.dtype == torch.int64
     assert torch.equal(order, torch.argsort(rows, stable=True))
 
@@ -32,8 +32,8 @@ def _storage(t: torch.Tensor) -> int:
 
 def test_flat_maps_keep_groups_and_couples_as_views():
     x = random_batch(seed=31)
-    kmap = km.submanifold_map(x.cset, 3, 1)
-    rows_in, rows_out, starts = kmap._flat
+    kmap = maps.submanifold_map(x.cset, 3, 1)
+    rows_in, rows_out, starts = kmap.flat
     assert starts[-1] == rows_in.numel() == sum(i.numel() for _, i, _ in kmap.pairs)
     for (_, i, o), a in zip(kmap.pairs, starts, strict=False):
         assert _storage(i) == _storage(rows_in) and _storage(o) == _storage(rows_out)
@@ -49,14 +49,14 @@ def test_flat_maps_keep_groups_and_couples_as_views():
         assert torch.equal(ri, torch.cat([ia, ib])) and torch.equal(ro, torch.cat([oa, ob]))
         assert torch.equal(ri, run.rows_in[a : a + 2 * r]) and _storage(ri) == _storage(rows_in)
     # The same groups as copies (no flat layout) give the same schedules.
-    copies = km.KernelMap(
+    copies = KernelMap(
         [(w, i.clone(), o.clone()) for w, i, o in kmap.pairs],
         kmap.n_in,
         kmap.n_out,
         kmap.identity,
         kmap.couples,
     )
-    assert copies._flat is None
+    assert copies.flat is None
     for side in (1, 2):
         for limit, piece in ((5, 2), (64, 3), (1 << 19, 1 << 19)):
             for got, ref in zip(
@@ -66,25 +66,25 @@ def test_flat_maps_keep_groups_and_couples_as_views():
                 for name in ("rows_in", "rows_out", "order", "offsets"):
                     assert torch.equal(getattr(got, name), getattr(ref, name))
     t = kmap.transposed()
-    assert t._flat is not None and t.couples
+    assert t.flat is not None and t.couples
     for (wt, it, ot), (w, i, o) in zip(t.pairs, kmap.pairs, strict=True):
         assert wt == w and torch.equal(it, o) and torch.equal(ot, i)
 
 
 def test_small_couples_share_padded_batched_steps(monkeypatch):
     x = random_batch(seed=32, channels=4)
-    kmap = km.submanifold_map(x.cset, 5, 1)
+    kmap = maps.submanifold_map(x.cset, 5, 1)
     sizes = [kmap.pairs[g][1].numel() for g in range(0, len(kmap.pairs), 2)]
     batch = sorted(sizes)[len(sizes) // 2]  # half of the couples are small
     (run,) = kmap.schedule(2, 1 << 20, 1 << 20, batch)
-    batched = [step for step in run.steps if isinstance(step[0], torch.Tensor)]
+    batched = [step for step in run.steps if isinstance(step.key, torch.Tensor)]
     assert batched and len(batched) < len(run.steps)
     seen = []
     for ids, m, a, r, first, ri, ro in run.steps:
         if not isinstance(ids, torch.Tensor):
             seen.append(ids)
             continue
-        assert m == 2 * ids.numel() <= 2 * km.COUPLES_PER_STEP and first
+        assert m == 2 * ids.numel() <= 2 * schedule.COUPLES_PER_STEP and first
         assert torch.equal(ri, run.rows_in[a : a + m * r])
         assert torch.equal(ro, run.rows_out[a : a + m * r])
         assert r == max(sizes[c] for c in ids.tolist()) <= batch
@@ -122,37 +122,51 @@ def test_small_couples_share_padded_batched_steps(monkeypatch):
 def test_from_flat_rejects_sizes_that_do_not_cover_the_rows():
     i = torch.arange(4)
     with pytest.raises(ValueError, match="every pair"):
-        km.KernelMap.from_flat([0, 1], i, i, [1, 2], 4, 4)
+        KernelMap.from_flat([0, 1], i, i, [1, 2], 4, 4)
     with pytest.raises(ValueError, match="every pair"):
-        km.KernelMap.from_flat([0], i, i, [2, 2], 4, 4)
+        KernelMap.from_flat([0], i, i, [2, 2], 4, 4)
     with pytest.raises(ValueError, match="one entry per pair"):
-        km.KernelMap.from_flat([0, 1], i, i[:3], [2, 2], 4, 4)
+        KernelMap.from_flat([0, 1], i, i[:3], [2, 2], 4, 4)
     # Empty groups are dropped and the kept ones still index the right rows.
-    kmap = km.KernelMap.from_flat([0, 1, 2], i, i.flip(0), [2, 0, 2], 4, 4)
+    kmap = KernelMap.from_flat([0, 1, 2], i, i.flip(0), [2, 0, 2], 4, 4)
     assert [w for w, _, _ in kmap.pairs] == [0, 2]
-    assert torch.equal(kmap._rows_of(2, 1, 2), torch.tensor([1, 0]))
+    assert torch.equal(kmap.group_rows(2, 1, 2), torch.tensor([1, 0]))
 
 
 def test_kernels_on_one_set_share_one_grid():
     x = random_batch(seed=33)
     cset = x.cset
     for k, d in ((3, 1), (5, 1), (3, 2)):  # all fit the shared padding of 2
-        kmap = km.submanifold_map(cset, k, d)
-        search = km.build_search(cset, cset, k, d, d * cset.stride)
+        kmap = maps.submanifold_map(cset, k, d)
+        by_search = search.build_search(cset, cset, k, d, d * cset.stride)
         # The centre's (i, i) pairs are not stored: the identity GEMM covers them.
-        assert _pairs(kmap) == {p for p in _pairs(search) if p[0] != kmap.identity}
-    grids = [key for key in cset.cache if key[0] == "grid"]
-    assert grids == [("grid", cset.stride, km.SHARED_PAD)]
-    km.submanifold_map(cset, 5, 2)  # needs a padding of 4: a grid of its own
-    assert sum(1 for key in cset.cache if key[0] == "grid") == 2
+        assert _pairs(kmap) == {p for p in _pairs(by_search) if p[0] != kmap.identity}
+    grids = [key for key in cset.cache if isinstance(key, grid.GridKey)]
+    assert grids == [grid.GridKey(cset.stride, grid.SHARED_PAD)]
+    maps.submanifold_map(cset, 5, 2)  # needs a padding of 4: a grid of its own
+    assert sum(1 for key in cset.cache if isinstance(key, grid.GridKey)) == 2
+
+
+def test_cache_keys_of_different_kinds_never_collide():
+    """A stride-3 set's shared grid (unit 3, padding 2) and its table of a 3^3 kernel of
+    dilation 2 carry the same numbers in their keys, and stay two entries of the cache."""
+    cset = random_batch(seed=46, stride=3).cset
+    table = maps.submanifold_table(cset, 3, 2)
+    assert grid.GridKey(3, 2) != maps.TableKey(3, 2)
+    assert isinstance(cset.cache[grid.GridKey(3, 2)], grid.Grid)
+    assert cset.cache[maps.TableKey(3, 2)] is table
+    kmap = maps.submanifold_map(cset, 5, 1)  # looks its pairs up in that grid
+    by_search = search.build_search(cset, cset, 5, 1, 3)
+    assert _pairs(kmap) == {p for p in _pairs(by_search) if p[0] != kmap.identity}
+    assert maps.submanifold_table(cset, 3, 2) is table
 
 
 def test_grid_refuses_a_kernel_beyond_its_padding_and_looks_up_by_z():
     x = random_batch(seed=34)
-    grid = km._Grid.make(x.cset, x.cset, 1, x.cset.stride)
+    tables = grid.Grid.make(x.cset, x.cset, 1, x.cset.stride)
     with pytest.raises(ValueError, match="padding"):
-        grid.for_kernel(5, 1)
-    g3 = grid.for_kernel(3, 1)
+        tables.for_kernel(5, 1)
+    g3 = tables.for_kernel(3, 1)
     xy = list(range(9))
     assert torch.equal(g3.lookup_by_z(xy), g3.lookup(xy).permute(2, 0, 1))
 
@@ -160,27 +174,27 @@ def test_grid_refuses_a_kernel_beyond_its_padding_and_looks_up_by_z():
 @pytest.mark.parametrize("k,d,stride", [(3, 1, 1), (5, 1, 2), (3, 2, 1), (4, 1, 1)])
 def test_window_codes_find_the_pairs_of_the_whole_table(k, d, stride, monkeypatch):
     x = random_batch(seed=36 + k, stride=stride)
-    grid = km._grid(x.cset, x.cset, k, d, x.cset.stride)
+    tables = grid.shared_grid(x.cset, x.cset, k, d, x.cset.stride)
     xy = list(range(k * k))
-    table = grid.lookup_by_z(xy).view(k, -1)
-    for j, (q, rows) in enumerate(grid.hits_by_z(xy)):
+    table = tables.lookup_by_z(xy).view(k, -1)
+    for j, (q, rows) in enumerate(tables.hits_by_z(xy)):
         expected = (table[j] >= 0).nonzero().squeeze(1)
         assert torch.equal(q, expected) and torch.equal(rows, table[j][expected])
     # Both builders in build_grid give the same groups in the same order, equal to search's.
-    by_table = km.build_grid(x.cset, x.cset, k, d, x.cset.stride)
-    monkeypatch.setattr(km, "CODES_FROM", 0)
-    by_codes = km.build_grid(x.cset, x.cset, k, d, x.cset.stride)
+    by_table = grid.build_grid(x.cset, x.cset, k, d, x.cset.stride)
+    monkeypatch.setattr(grid, "CODES_FROM", 0)
+    by_codes = grid.build_grid(x.cset, x.cset, k, d, x.cset.stride)
     assert [w for w, _, _ in by_codes.pairs] == [w for w, _, _ in by_table.pairs]
     for (_, i, o), (_, i2, o2) in zip(by_codes.pairs, by_table.pairs, strict=True):
         assert torch.equal(i, i2) and torch.equal(o, o2)
-    assert _pairs(by_codes) == _pairs(km.build_search(x.cset, x.cset, k, d, d * x.cset.stride))
+    assert _pairs(by_codes) == _pairs(search.build_search(x.cset, x.cset, k, d, d * x.cset.stride))
 
 
 def test_maps_of_isolated_voxels_have_only_the_identity():
     coords = torch.tensor([[0, 0, 0, 0], [0, 9, 9, 9], [1, 0, 0, 0]], dtype=torch.int32)
     x = SparseTensor(coords, torch.randn(3, 2, dtype=torch.float64))
     for k in (3, 5):
-        kmap = km.submanifold_map(x.cset, k, 1)
+        kmap = maps.submanifold_map(x.cset, k, 1)
         assert kmap.pairs == [] and kmap.identity == k**3 // 2 and kmap.couples
         conv = SparseConv3d(2, 2, k).double()
         torch.testing.assert_close(conv(x).feats, x.feats @ conv.weight[k**3 // 2])
@@ -203,10 +217,10 @@ def test_downsample_floors_every_coordinate(in_stride, factor):
 @pytest.mark.parametrize("in_stride,k", [(1, 2), (2, 2), (1, 4), (1, 6), (3, 2)])
 def test_block_maps_match_the_search_builder(in_stride, k):
     x = random_batch(seed=36 + k, stride=in_stride)
-    out, kmap = km.strided_map(x.cset, k, k, 1)
-    assert kmap._flat is not None
-    search = km.build_search(x.cset, out, k, 1, x.cset.stride)
-    assert _pairs(kmap) == _pairs(search)
+    out, kmap = maps.strided_map(x.cset, k, k, 1)
+    assert kmap.flat is not None
+    by_search = search.build_search(x.cset, out, k, 1, x.cset.stride)
+    assert _pairs(kmap) == _pairs(by_search)
 
 
 def test_coarse_key_mask_needs_a_power_of_two():
@@ -229,36 +243,36 @@ def _fresh_set(seed: int, stride: int = 1):
 def test_narrower_kernels_take_their_maps_from_a_wider_one(wide, narrow, stride):
     """With a wider map cached, a narrower kernel's map is its subset of offsets: the same
     groups, weight rows and pairs, in the same order, as a map looked up from scratch."""
-    direct = km.submanifold_map(_fresh_set(40, stride), *narrow)
+    direct = maps.submanifold_map(_fresh_set(40, stride), *narrow)
     cset = _fresh_set(40, stride)
-    km.submanifold_map(cset, *wide)
-    assert km._cached_wider_map(cset, *narrow)[1:] == wide
-    derived = km.submanifold_map(cset, *narrow)
+    maps.submanifold_map(cset, *wide)
+    assert maps._cached_wider_map(cset, *narrow)[1:] == wide
+    derived = maps.submanifold_map(cset, *narrow)
     assert derived.couples and derived.identity == direct.identity
     assert [g[0] for g in derived.pairs] == [g[0] for g in direct.pairs]
     for (_, i, o), (_, i2, o2) in zip(derived.pairs, direct.pairs, strict=True):
         assert torch.equal(i, i2) and torch.equal(o, o2)
     k, d = narrow
-    search = km.build_search(cset, cset, k, d, d * stride)
-    assert _pairs(derived) == {p for p in _pairs(search) if p[0] != derived.identity}
+    by_search = search.build_search(cset, cset, k, d, d * stride)
+    assert _pairs(derived) == {p for p in _pairs(by_search) if p[0] != derived.identity}
 
 
 def test_only_maps_that_hold_every_offset_are_reused():
     cset = _fresh_set(41)
-    km.submanifold_map(cset, 5, 1)
-    km.submanifold_map(cset, 3, 2)
-    assert km._cached_wider_map(cset, 3, 3) is None  # reach 3 > 2
-    assert km._cached_wider_map(cset, 5, 1) is None  # the same kernel: not a wider one
-    assert km._cached_wider_map(cset, 3, 1)[1:] == (5, 1)  # (3, 2) lacks the odd offsets
+    maps.submanifold_map(cset, 5, 1)
+    maps.submanifold_map(cset, 3, 2)
+    assert maps._cached_wider_map(cset, 3, 3) is None  # reach 3 > 2
+    assert maps._cached_wider_map(cset, 5, 1) is None  # the same kernel: not a wider one
+    assert maps._cached_wider_map(cset, 3, 1)[1:] == (5, 1)  # (3, 2) lacks the odd offsets
     cset = _fresh_set(42)
-    km.submanifold_map(cset, 3, 2)
-    assert km._cached_wider_map(cset, 3, 1) is None
+    maps.submanifold_map(cset, 3, 2)
+    assert maps._cached_wider_map(cset, 3, 1) is None
 
 
 def test_isolated_voxels_derive_an_empty_map():
     cset = SparseTensor(torch.tensor([[0, 0, 0, 0], [0, 9, 9, 9]]), torch.ones(2, 1)).cset
-    km.submanifold_map(cset, 5, 1)
-    kmap = km.submanifold_map(cset, 3, 1)
+    maps.submanifold_map(cset, 5, 1)
+    kmap = maps.submanifold_map(cset, 3, 1)
     assert kmap.pairs == [] and kmap.identity == 13
 
 
@@ -271,11 +285,11 @@ def test_prepare_kernel_maps_builds_the_widest_first():
     from transloc3d.sparse import prepare_kernel_maps
 
     prepare_kernel_maps(x, convs)
-    keys = [k for k in x.cset.cache if k[0] == "kmap"]
-    assert keys[:2] == [("kmap", 5, 1, 1), ("kmap", 3, 1, 1)]
+    keys = [k for k in x.cset.cache if isinstance(k, maps.MapKey)]
+    assert keys[:2] == [maps.MapKey(5, 1, 1), maps.MapKey(3, 1, 1)]
     # The 3^3 map, taken from the 5^3 one, equals a fresh look-up.
-    direct = km.submanifold_map(random_batch(seed=43).cset, 3, 1)
-    assert _pairs(km.submanifold_map(x.cset, 3, 1)) == _pairs(direct)
+    direct = maps.submanifold_map(random_batch(seed=43).cset, 3, 1)
+    assert _pairs(maps.submanifold_map(x.cset, 3, 1)) == _pairs(direct)
 
 
 def test_sets_and_maps_are_freed_without_the_garbage_collector():
@@ -295,7 +309,7 @@ def test_sets_and_maps_are_freed_without_the_garbage_collector():
         assert down.cset.parent is x.cset
         up = SparseConvTranspose3d(3, 3, 2, stride=2)(down)
         assert up.cset is x.cset
-        kmap = km.submanifold_map(x.cset, 3, 1)
+        kmap = maps.submanifold_map(x.cset, 3, 1)
         t = kmap.transposed()
         assert t.transposed() is kmap and kmap.transposed() is t
         f = x.feats.detach().requires_grad_(True)

@@ -5,8 +5,7 @@ from __future__ import annotations
 import torch
 
 from tests.sparse.helpers import random_batch
-from transloc3d.sparse import SparseConv3d, SparseTensor, sparse_conv
-from transloc3d.sparse import kernel_map as km
+from transloc3d.sparse import SparseConv3d, SparseTensor, maps, sparse_conv
 
 
 def _per_cloud(x: SparseTensor, fn):
@@ -49,7 +48,7 @@ def test_replace_shares_coordinates_and_maps():
     y = x.replace(x.feats * 2)
     assert y.cset is x.cset
     SparseConv3d(3, 3, 3)(x)
-    assert km.submanifold_map(y.cset, 3, 1) is km.submanifold_map(x.cset, 3, 1)
+    assert maps.submanifold_map(y.cset, 3, 1) is maps.submanifold_map(x.cset, 3, 1)
 
 
 def test_gradients_match_finite_differences():
@@ -57,7 +56,7 @@ def test_gradients_match_finite_differences():
     for k, s in ((3, 1), (2, 2), (3, 2)):
         conv = SparseConv3d(2, 3, k, stride=s).double()
         _, layer_map = conv.kernel_map(x)  # the dense neighbour table for (3, 1)
-        kmap = km.submanifold_map(x.cset, k, 1) if s == 1 else layer_map
+        kmap = maps.submanifold_map(x.cset, k, 1) if s == 1 else layer_map
         feats = x.feats.clone().requires_grad_(True)
         weight = conv.weight.detach().clone().requires_grad_(True)
         bias = torch.randn(3, dtype=torch.float64, requires_grad=True)

@@ -16,7 +16,7 @@ from torch import nn
 
 from transloc3d.errors import InputError
 from transloc3d.sparse import Linear, SparseConv3d, SparseConvTranspose3d, SparseTensor, collate
-from transloc3d.sparse import kernel_map as km
+from transloc3d.sparse import maps as km
 
 
 def count_parameters(model: nn.Module, depth: int = 1) -> dict[str, int]:

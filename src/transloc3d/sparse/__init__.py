@@ -2,6 +2,12 @@
 
 Why our own: MinkowskiEngine no longer builds on current PyTorch/CUDA, spconv's CPU wheel has no
 backward pass, and torchsparse is not on PyPI. The same code runs on CPU and CUDA.
+
+Modules: ``coords`` (packed voxel keys, :class:`CoordinateSet`), ``tensor``
+(:class:`SparseTensor`), ``quantize`` (points to voxels), ``kernel_map`` (:class:`KernelMap`),
+``maps`` (the maps of each kind of convolution, cached on their sets), ``grid`` and ``search``
+(the two map builders), ``neighbors`` (dense tables for im2col), ``schedule`` (GEMM steps and
+segment-sum plans), ``sorting``, ``functional`` (:func:`sparse_conv`) and ``nn`` (layers).
 """
 
 from transloc3d.sparse.coords import COORD_LIMIT, CoordinateSet

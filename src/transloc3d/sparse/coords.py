@@ -8,8 +8,8 @@ five ARF branches' 3^3 convolutions on the stem's voxels build a single map.
 Coordinates are hashed by packing (batch, x, y, z) into one int64 key: 15 bits of batch index and
 16 bits per axis, each axis biased so that negative coordinates keep the lexicographic order.
 Sorting the keys and searching them (``torch.searchsorted``) replaces a hash table, which plain
-PyTorch does not offer; for the common case a small dense column grid is faster still
-(see :mod:`transloc3d.sparse.kernel_map`).
+PyTorch does not offer; where it fits, a small dense column grid serves kernel maps without
+any search (see :mod:`transloc3d.sparse.grid`).
 """
 
 from __future__ import annotations
@@ -149,10 +149,11 @@ class CoordinateSet:
 
     @property
     def parent(self) -> CoordinateSet | None:
-        """The set this one was downsampled from (for transposed convolutions), while it lives.
-        A weak reference: the finer set's cache holds this one, so a strong one back would make
-        a cycle that only the garbage collector frees, and a batch's sets and kernel maps would
-        outlive it (eval groups piled up: +115 MiB at batch 64)."""
+        """The set this one was downsampled from (for transposed convolutions), while it lives;
+        ``None`` after. A weak reference: the finer set's cache holds this one, so a strong one
+        back would make a cycle that only the garbage collector frees, and a batch's sets and
+        kernel maps would outlive its tensors (docs/engine.md, "Design notes": no reference
+        cycles)."""
         return None if self._parent is None else self._parent()
 
     # -- basic facts --------------------------------------------------------------------------
@@ -164,6 +165,7 @@ class CoordinateSet:
 
     @property
     def device(self) -> torch.device:
+        """The device of the coordinates and of every map built on them."""
         return self.coords.device
 
     @property
@@ -181,6 +183,8 @@ class CoordinateSet:
         return self._batch_counts
 
     def to(self, device: torch.device | str) -> CoordinateSet:
+        """The same voxels, in the same row order, on ``device`` (this set itself when it is
+        there already). Cached: one copy per device, with maps of its own."""
         device = torch.device(device)
         if device == self.device:
             return self

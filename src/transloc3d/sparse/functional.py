@@ -24,15 +24,19 @@ import torch
 import torch.nn.functional as F
 
 from transloc3d.errors import InputError
-from transloc3d.sparse.kernel_map import KernelMap, NeighborTable
+from transloc3d.sparse.kernel_map import KernelMap
+from transloc3d.sparse.neighbors import NeighborTable
+from transloc3d.sparse.schedule import Run
 
-# Rough per-element costs (ns) on a 2-core AVX-512 CPU, from benchmarks/sparse_conv.py's
-# micro-measurements: a multiply-add in a GEMM, a moved float, a gathered or scattered row.
+# Per-element costs (ns) of the cost model: a multiply-add in a GEMM, a moved float, a gathered
+# or scattered row (docs/engine.md, "Design notes": the cost model).
 _NS_FLOP, _NS_FLOAT, _NS_ROW = 1 / 200, 0.4, 12.0
 
 
 def use_columns(kmap: KernelMap, c_in: int, c_out: int, kernel_volume: int) -> bool:
-    """Whether the im2col evaluation is expected to beat the per-offset pairs."""
+    """Whether the im2col evaluation of a ``c_in`` -> ``c_out`` convolution over ``kmap`` (of
+    ``kernel_volume`` weight rows) is estimated to take less time than the per-offset pairs:
+    the columns' cost grows with n_out * kernel_volume * c_in, the pairs' with the pairs."""
     pairs = kmap.num_pairs
     cols = kmap.n_out * kernel_volume * c_in
     t_cols = cols * (2 * c_out * _NS_FLOP + _NS_FLOAT)
@@ -44,13 +48,14 @@ def use_columns(kmap: KernelMap, c_in: int, c_out: int, kernel_volume: int) -> b
 #: to add), smaller ones bound the memory a convolution takes on top of its input and output.
 PRODUCT_BUFFER_BYTES = 1 << 27
 
-#: Bytes of the rows one GEMM step gathers (or produces) per matrix: about a quarter of a core's
-#: L2 cache on the benchmark CPU, so a step's gathered rows and products stay in it.
+#: Bytes of the rows one GEMM step gathers (or produces) per matrix, so that a step's gathered
+#: rows and products stay in a core's L2 cache (docs/engine.md, "Design notes": L2-sized pieces).
 PIECE_BYTES = 1 << 19
 
 
 #: Couples of at most this many rows per group share batched GEMM steps in sums over the
-#: output rows (:meth:`KernelMap.schedule`'s ``batch``).
+#: output rows (:meth:`KernelMap.schedule`'s ``batch``; docs/engine.md, "Design notes": batched
+#: small couples).
 BATCH_ROWS = 512
 
 
@@ -101,8 +106,9 @@ def _gemm_tn(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, m: int, add: b
         torch.bmm(at, bv, out=out)
 
 
-def _step_rows(runs) -> int:
-    return max((step[1] * step[3] for run in runs for step in run.steps), default=0)
+def _step_rows(runs: list[Run]) -> int:
+    """The most buffer rows one step of ``runs`` fills."""
+    return max((step.matrices * step.rows for run in runs for step in run.steps), default=0)
 
 
 def _pairs_conv(

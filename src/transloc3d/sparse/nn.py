@@ -12,8 +12,9 @@ import torch
 from torch import nn
 
 from transloc3d.errors import InputError
-from transloc3d.sparse import kernel_map as km
+from transloc3d.sparse import maps
 from transloc3d.sparse.functional import sparse_conv
+from transloc3d.sparse.kernel_map import kernel_offsets
 from transloc3d.sparse.tensor import SparseTensor
 
 #: Up to this many input channels a stride-1 convolution runs the columns (im2col) evaluation
@@ -72,18 +73,18 @@ class SparseConv3d(nn.Module):
     def kernel_offsets(self) -> torch.Tensor:
         """(kernel_volume, 3) integer offsets, in input-voxel units before dilation, in the order
         of ``weight``'s first dimension."""
-        return km.kernel_offsets(self.kernel_size)
+        return kernel_offsets(self.kernel_size)
 
     def kernel_map(self, x: SparseTensor):
         """Output coordinate set and kernel map for input ``x`` (cached on its voxels): a
-        :class:`~transloc3d.sparse.kernel_map.NeighborTable` for a stride-1 odd kernel on at
+        :class:`~transloc3d.sparse.neighbors.NeighborTable` for a stride-1 odd kernel on at
         most :data:`COLUMNS_MAX_CHANNELS` input channels, a ``KernelMap`` otherwise."""
         if self.stride == 1:
             k = self.kernel_size
             if k > 1 and k % 2 == 1 and self.in_channels <= COLUMNS_MAX_CHANNELS:
-                return x.cset, km.submanifold_table(x.cset, k, self.dilation)
-            return x.cset, km.submanifold_map(x.cset, k, self.dilation)
-        return km.strided_map(x.cset, self.kernel_size, self.stride, self.dilation)
+                return x.cset, maps.submanifold_table(x.cset, k, self.dilation)
+            return x.cset, maps.submanifold_map(x.cset, k, self.dilation)
+        return maps.strided_map(x.cset, self.kernel_size, self.stride, self.dilation)
 
     def _check_input(self, x) -> None:
         if not isinstance(x, SparseTensor):
@@ -152,7 +153,7 @@ class SparseConvTranspose3d(SparseConv3d):
                 f"output stride {fine.stride} x {self.stride} does not match "
                 f"input stride {x.stride}"
             )
-        kmap = km.transposed_map(x.cset, fine, self.kernel_size, self.stride, self.dilation)
+        kmap = maps.transposed_map(x.cset, fine, self.kernel_size, self.stride, self.dilation)
         return SparseTensor(fine, sparse_conv(x.feats, weight, kmap, bias=bias))
 
 

@@ -91,9 +91,9 @@ def collate(
         if feats is not None and feats[b].shape[0] != pts.shape[0]:
             n_f = feats[b].shape[0]
             raise InputError(f"cloud {b}: {pts.shape[0]} points but {n_f} feature rows")
-    # All clouds at once: one floor, one check and one unique instead of one per cloud (16
-    # submaps: 3.6 instead of 8.3 ms). Batch is the keys' top field, so the sorted keys are
-    # every cloud's own sorted voxels in batch order, as quantize gives them.
+    # All clouds at once: one floor, one check and one unique instead of one per cloud
+    # (docs/engine.md, "Design notes": batched quantisation). Batch is the keys' top field, so
+    # the sorted keys are every cloud's own sorted voxels in batch order, as quantize gives them.
     sizes = [int(p.shape[0]) for p in clouds]
     points = torch.cat([p.to(device=device, dtype=torch.float64) for p in clouds])
     try:

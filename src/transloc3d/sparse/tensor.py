@@ -116,7 +116,7 @@ class SparseTensor:
         starts = self.cloud_starts() if v.dim() == 2 else None
         if starts is not None:
             # One bag per cloud: each thread sums whole clouds, where index_add_ runs serially
-            # over the rows (2x faster for 4 submaps at 64 channels).
+            # over the rows (docs/engine.md, "Design notes": per-cloud sums).
             rows = torch.arange(v.shape[0], device=v.device)
             return F.embedding_bag(rows, v, starts, mode="sum")
         out = v.new_zeros((self.batch_size, *v.shape[1:]))
