@@ -78,6 +78,12 @@ def _report(s) -> None:
         state = "converged (validation.patience validations without a new best)"
     else:
         state = "finished" if s.finished else "stopped (resume with --resume)"
+    if s.new_steps == 0 and s.steps > 0:
+        print(
+            f"{s.out_dir}: nothing to do: {state} at step {s.steps}, epoch {s.epochs}; the run "
+            "folder is unchanged"
+        )
+        return
     print(f"{s.out_dir}: {state} after {s.steps} steps, {s.epochs} epochs")
     if s.initial_validation:
         iv = s.initial_validation

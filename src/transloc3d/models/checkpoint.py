@@ -8,13 +8,17 @@ refuse a checkpoint that does not match what it was made with:
 - ``model_hash``: SHA-256 of the model config (canonical JSON): same architecture;
 - ``hash``: SHA-256 of the model config and every weight's bytes: same network, same numbers.
 
-Files are written atomically (temporary file + rename): an interrupted write leaves the previous
+A third, ``payload_sha256``, covers everything else a resumed run restores (the run's config,
+epoch, step, metrics and the training state: optimiser, scheduler, scaler, sampler and RNG), so
+that a flipped byte anywhere in a checkpoint is refused, not resumed from. Files are written
+atomically (temporary file + rename): an interrupted write, or a full disk, leaves the previous
 checkpoint in place.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -28,7 +32,7 @@ import torch
 from transloc3d.errors import InputError, MissingFileError
 from transloc3d.models.base import PlaceRecognitionNet
 from transloc3d.models.config import ModelConfig, config_from_dict
-from transloc3d.utils.io import atomic_path
+from transloc3d.utils.io import atomic_write_bytes
 
 CHECKPOINT_FORMAT = "transloc3d.checkpoint"
 CHECKPOINT_VERSION = 1
@@ -52,6 +56,44 @@ def weights_hash(config: ModelConfig | dict, state: dict[str, torch.Tensor]) -> 
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
         h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
+
+
+def content_hash(obj) -> str:
+    """SHA-256 of nested dicts, lists, tuples, tensors, arrays, numbers, strings and None: the
+    structure, every key, and every tensor's dtype, shape and bytes."""
+    h = hashlib.sha256()
+    _feed(h, obj)
+    return h.hexdigest()
+
+
+def _feed(h, obj) -> None:
+    import numpy as np
+
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous().reshape(-1)
+        h.update(f"T{t.dtype}{tuple(obj.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(obj, np.ndarray):
+        h.update(f"A{obj.dtype.str}{obj.shape}".encode() + np.ascontiguousarray(obj).tobytes())
+    elif isinstance(obj, dict):
+        h.update(b"{")
+        for key in sorted(obj, key=repr):
+            _feed(h, key)
+            _feed(h, obj[key])
+        h.update(b"}")
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"[" if isinstance(obj, list) else b"(")
+        for v in obj:
+            _feed(h, v)
+        h.update(b"]")
+    elif obj is None or isinstance(obj, (bool, int, float, str, bytes)):
+        h.update(repr((type(obj).__name__, obj)).encode())
+    else:
+        raise TypeError(f"content_hash: cannot hash {type(obj).__name__}")
+
+
+#: The fields of a checkpoint file that ``payload_sha256`` covers (the weights have ``hash``).
+PAYLOAD_FIELDS = ("run_config", "epoch", "step", "metrics", "train_state")
 
 
 @dataclass
@@ -130,8 +172,12 @@ def save_checkpoint(
         "metrics": ckpt.metrics,
         "train_state": train_state,
     }
-    with atomic_path(path) as tmp:
-        torch.save(doc, tmp)
+    doc["payload_sha256"] = content_hash({k: doc[k] for k in PAYLOAD_FIELDS})
+    # Serialised in memory first: a full disk then fails in a plain write, which names the
+    # file, where torch.save's own writer would fail with a stream error.
+    buf = io.BytesIO()
+    torch.save(doc, buf)
+    atomic_write_bytes(path, buf.getvalue())
     return ckpt
 
 
@@ -165,6 +211,12 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> Checkpoint:
     actual = weights_hash(config, state)
     if actual != stored:
         raise CheckpointError(f"{path}: weights do not match the hash stored with them (corrupt?)")
+    payload = doc.get("payload_sha256")  # absent from checkpoints written before 2026-12-21
+    if payload is not None and payload != content_hash({k: doc.get(k) for k in PAYLOAD_FIELDS}):
+        raise CheckpointError(
+            f"{path}: its config, counters, metrics or training state (optimiser, scheduler, "
+            "sampler, RNG) do not match the checksum stored with them (corrupt?)"
+        )
     return Checkpoint(
         path,
         config,

@@ -48,7 +48,11 @@ class EpochEnd:
 
 
 class Callback:
-    """A part of the training loop that watches it; every hook does nothing by default."""
+    """A part of the training loop that watches it; every hook does nothing by default.
+    ``writes_run_folder``: whether it writes into the run folder (the trainer then holds the
+    folder's lock, :class:`~transloc3d.train.run_folder.RunLock`, while it trains)."""
+
+    writes_run_folder = False
 
     def on_fit_start(self, trainer: Trainer) -> None:
         """Called first in ``fit``, before any step or validation."""

@@ -14,10 +14,10 @@ from transloc3d.train.callbacks import Callback, EpochEnd
 from transloc3d.train.log import StepRecord
 from transloc3d.train.run_folder import (
     BEST_FILE,
-    CONFIG_FILE,
     INIT_FILE,
     LAST_FILE,
     training_state,
+    write_config,
 )
 
 
@@ -37,6 +37,8 @@ class Checkpoints(Callback):
     checkpoint is written after the log lines of the steps it holds: a run killed between the
     two resumes with the log of every step it has done.
     """
+
+    writes_run_folder = True
 
     def __init__(self, run_dir: str | Path):
         self.run_dir = Path(run_dir)
@@ -61,7 +63,7 @@ class Checkpoints(Callback):
     def on_fit_start(self, trainer) -> None:
         """The folder, config.yaml, and a new run's init.pt."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        trainer.cfg.to_yaml(self.run_dir / CONFIG_FILE)
+        write_config(self.run_dir, trainer.cfg)
         if trainer.resumed_from is None:
             self.save(trainer, INIT_FILE, with_state=False)
 

@@ -213,9 +213,92 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise InputError(message)
+        for key, value, ok, rule in self._ranges():
+            if not ok:
+                raise InputError(f"{key} = {value!r}: must be {rule}")
         device = self.device
         if not (device == "cpu" or device == "cuda" or device.startswith("cuda:")):
             raise InputError(f"device must be cpu, cuda or cuda:N, got {device!r}")
+
+    def _ranges(self):
+        """(key, value, within its range, the range in words) of every bounded number."""
+        a = self.augment
+        prob = "in [0, 1]"
+        yield from (
+            ("loss.margin", self.loss.margin, self.loss.margin >= 0, ">= 0"),
+            ("optim.weight_decay", self.optim.weight_decay, self.optim.weight_decay >= 0, ">= 0"),
+            ("schedule.gamma", self.schedule.gamma, self.schedule.gamma > 0, "> 0"),
+            (
+                "schedule.milestones",
+                list(self.schedule.milestones),
+                all(m >= 1 for m in self.schedule.milestones),
+                "epochs >= 1",
+            ),
+            (
+                "data.val_fraction",
+                self.data.val_fraction,
+                0 <= self.data.val_fraction < 1,
+                "in [0, 1)",
+            ),
+            (
+                "sampler.batch_expansion_th",
+                self.sampler.batch_expansion_th,
+                0 <= self.sampler.batch_expansion_th <= 1,
+                prob,
+            ),
+            (
+                "validation.every_epochs",
+                self.validation.every_epochs,
+                self.validation.every_epochs >= 0,
+                ">= 0",
+            ),
+            (
+                "validation.patience",
+                self.validation.patience,
+                self.validation.patience >= 0,
+                ">= 0",
+            ),
+            (
+                "validation.batch_size",
+                self.validation.batch_size,
+                self.validation.batch_size >= 1,
+                ">= 1",
+            ),
+            (
+                "validation.neighbour_radius",
+                self.validation.neighbour_radius,
+                self.validation.neighbour_radius > 0,
+                "> 0 metres",
+            ),
+            (
+                "checkpoint.every_steps",
+                self.checkpoint.every_steps,
+                self.checkpoint.every_steps >= 0,
+                ">= 0",
+            ),
+            ("threads", self.threads, self.threads >= 0, ">= 0 (0: PyTorch's default)"),
+            ("seed", self.seed, self.seed >= 0, ">= 0"),
+            ("augment.erase_p", a.erase_p, 0 <= a.erase_p <= 1, prob),
+            ("augment.flip_x", a.flip_x, 0 <= a.flip_x <= 1, prob),
+            ("augment.flip_y", a.flip_y, 0 <= a.flip_y <= 1, prob),
+            ("augment.max_remove", a.max_remove, 0 <= a.max_remove < 1, "in [0, 1)"),
+            ("augment.jitter_sigma", a.jitter_sigma, a.jitter_sigma >= 0, ">= 0"),
+            ("augment.jitter_clip", a.jitter_clip, a.jitter_clip >= 0, ">= 0"),
+            ("augment.translate_sigma", a.translate_sigma, a.translate_sigma >= 0, ">= 0"),
+            ("augment.max_rotation_deg", a.max_rotation_deg, a.max_rotation_deg >= 0, ">= 0"),
+            (
+                "augment.erase_area",
+                list(a.erase_area),
+                len(a.erase_area) == 2 and 0 < a.erase_area[0] <= a.erase_area[1] <= 1,
+                "[low, high] with 0 < low <= high <= 1",
+            ),
+            (
+                "augment.erase_aspect",
+                list(a.erase_aspect),
+                len(a.erase_aspect) == 2 and 0 < a.erase_aspect[0] <= a.erase_aspect[1],
+                "[low, high] with 0 < low <= high",
+            ),
+        )
 
     @property
     def model_config(self) -> ModelConfig:

@@ -64,20 +64,34 @@ class JsonlLog(Callback):
     those steps are run again, and the log holds each line once.
     """
 
+    writes_run_folder = True
+
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
 
     def write(self, record: dict) -> None:
-        """Append ``record`` as one line."""
-        with open(self.path, "a") as fh:
-            fh.write(json.dumps(record) + "\n")
+        """Append ``record`` as one line (an error of the disk names the file)."""
+        try:
+            with open(self.path, "a") as fh:
+                fh.write(json.dumps(record) + "\n")
+        except OSError as exc:
+            raise OSError(
+                exc.errno, f"writing {self.path.name}: {exc.strerror}", str(self.path)
+            ) from None
 
     def on_fit_start(self, trainer) -> None:
-        """On a resume, drop the lines after step ``trainer.resumed_from``."""
+        """A new run starts an empty log (one killed before its first last.pt may have left
+        lines: that run is gone, its folder holds no run). On a resume, drop the lines after
+        step ``trainer.resumed_from`` (and a last line that a crash or a full disk cut short)."""
+        if trainer.resumed_from is None and self.path.is_file():
+            atomic_write_text(self.path, "")
         if trainer.resumed_from is not None and self.path.is_file():
             keep = []
             for line in self.path.read_text().splitlines():
-                rec = json.loads(line)
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a torn line: its step is run again and written whole
                 if rec.get("step", 0) <= trainer.resumed_from:
                     keep.append(line)
             atomic_write_text(self.path, "".join(k + "\n" for k in keep))

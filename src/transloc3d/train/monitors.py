@@ -81,6 +81,8 @@ class TensorBoard(Callback):
     after its checkpoint's step.
     """
 
+    writes_run_folder = True
+
     def __init__(self, log_dir: str | Path):
         self.log_dir = Path(log_dir)
         self.writer = None

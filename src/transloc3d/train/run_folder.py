@@ -11,6 +11,7 @@ A run folder holds
     best.pt        the weights of the best validation (with validation off: the last epoch's),
                    without a training state
     tensorboard/   TensorBoard event files, when the ``tensorboard`` package is installed
+    .lock          held by the one process writing the run (:class:`RunLock`)
 
 The checkpoints are :func:`transloc3d.models.checkpoint.save_checkpoint` files (written
 atomically) that also carry the run's config, epoch, step and metrics. This module reads a
@@ -20,20 +21,118 @@ building a trainer.
 
 from __future__ import annotations
 
+import hashlib
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+import yaml
 
 from transloc3d.errors import InputError, MissingFileError
 from transloc3d.models.checkpoint import Checkpoint, CheckpointError, read_checkpoint
 from transloc3d.train.config import TrainConfig, config_from_mapping
+from transloc3d.utils.io import atomic_write_text
 
 CONFIG_FILE = "config.yaml"
 INIT_FILE = "init.pt"
 LAST_FILE = "last.pt"
 BEST_FILE = "best.pt"
 TENSORBOARD_DIR = "tensorboard"
+LOCK_FILE = ".lock"
+#: The files written atomically, whose interrupted writes leave temporaries behind.
+ATOMIC_FILES = (CONFIG_FILE, INIT_FILE, LAST_FILE, BEST_FILE, "log.jsonl")
+#: The first line of config.yaml: the SHA-256 of the rest, so that a hand edit shows.
+_CONFIG_MARK = "# transloc3d run config; sha256 of what follows: "
+
+
+class RunLock:
+    """One writer per run folder: an exclusive ``flock`` on ``RUN/.lock``, which holds the
+    writer's PID. The system drops the lock when its process ends, so a crashed run leaves no
+    stale lock. Where ``fcntl`` is missing (Windows) it locks nothing."""
+
+    def __init__(self, run_dir: str | Path):
+        self.path = Path(run_dir) / LOCK_FILE
+        self._fh = None
+
+    @property
+    def held(self) -> bool:
+        return self._fh is not None
+
+    def acquire(self) -> None:
+        """Take the lock, or raise InputError naming the process that holds it."""
+        try:
+            import fcntl
+        except ImportError:  # not POSIX
+            return
+        if self._fh is not None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(self.path, "a+")
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            fh.close()
+            raise InputError(
+                f"{self.path.parent}: another process (PID {holder}) is writing this run; a run "
+                "folder has one writer: wait for it, or use another --out"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        self._fh = fh
+
+    def release(self) -> None:
+        """Drop the lock (the file stays, empty of meaning until the next writer)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def write_config(run_dir: str | Path, cfg: TrainConfig) -> None:
+    """config.yaml: the resolved config, under a first line holding the SHA-256 of the rest."""
+    text = cfg.to_yaml()
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    atomic_write_text(Path(run_dir) / CONFIG_FILE, f"{_CONFIG_MARK}{digest}\n{text}")
+
+
+def check_config_unedited(run_dir: str | Path, cfg: TrainConfig) -> None:
+    """Refuse to resume a run whose config.yaml was edited by hand (its text no longer
+    matches the hash on its first line), naming the keys that differ from ``cfg`` (the config
+    of last.pt, which a resume continues with): its edits would be silently ignored."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        return
+    first, _, rest = path.read_text().partition("\n")
+    if not first.startswith(_CONFIG_MARK):
+        return  # written before the hash was kept: nothing to compare with
+    if first[len(_CONFIG_MARK) :] == hashlib.sha256(rest.encode()).hexdigest():
+        return
+    try:
+        edited = _flatten(yaml.safe_load(rest) or {})
+    except yaml.YAMLError:
+        edited = {}
+    saved = _flatten(cfg.to_dict())
+    keys = sorted(k for k in set(edited) | set(saved) if edited.get(k) != saved.get(k))
+    shown = ", ".join(f"{k}: {saved.get(k)!r} -> {edited.get(k)!r}" for k in keys[:5])
+    raise InputError(
+        f"{path}: edited since the run wrote it ({shown or 'not valid YAML'}); a resumed run "
+        f"continues with {LAST_FILE}'s config: give changes as overrides (transloc3d train "
+        f"--resume {run_dir} key=value), or restore the file"
+    )
+
+
+def _flatten(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items() if isinstance(d, dict) else ():
+        if isinstance(v, dict) and k != "model":
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 @dataclass
@@ -175,8 +274,11 @@ def run_progress(run_dir: str | Path) -> RunProgress | None:
 
 def resume_config(run_dir: str | Path) -> TrainConfig:
     """The training config a run folder's last.pt was written with (a missing last.pt raises
-    MissingFileError, one without a config CheckpointError)."""
-    return _run_config(read_checkpoint(Path(run_dir) / LAST_FILE))
+    MissingFileError, one without a config CheckpointError); a config.yaml edited by hand is
+    refused (:func:`check_config_unedited`)."""
+    cfg = _run_config(read_checkpoint(Path(run_dir) / LAST_FILE))
+    check_config_unedited(run_dir, cfg)
+    return cfg
 
 
 def _run_config(ckpt: Checkpoint) -> TrainConfig:

@@ -43,14 +43,17 @@ from transloc3d.train.monitors import ProgressBar, TensorBoard
 from transloc3d.train.multistage import multistage_backward
 from transloc3d.train.optim import build_optimizer, build_scheduler, follow_schedule
 from transloc3d.train.run_folder import (
+    ATOMIC_FILES,
     LAST_FILE,
     TENSORBOARD_DIR,
+    RunLock,
     TrainState,
     check_run_dir,
     restore_training_state,
 )
 from transloc3d.train.sampler import next_batch_size, shard
 from transloc3d.train.validation import Validation, validate_sets
+from transloc3d.utils.io import remove_temporaries
 
 __all__ = ["TrainSummary", "Trainer"]
 
@@ -72,6 +75,9 @@ class TrainSummary:
     finished: bool
     #: Stopped early: ``validation.patience`` validations without a new best.
     converged: bool = False
+    #: Steps this fit took (0: a resumed run already finished or at ``max_steps``; nothing in
+    #: its folder changed).
+    new_steps: int = 0
 
 
 def _sync(device: torch.device) -> None:
@@ -122,8 +128,19 @@ class Trainer:
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.device = _select_device(cfg.device, self.dist)
+        self.callbacks = self.default_callbacks() if callbacks is None else list(callbacks)
         check_run_dir(self.out, resume)
         data = load_training_data(cfg)
+        # One writer per run folder (whoever writes into it), taken once the inputs are known
+        # to be good, so that a refused run creates nothing; under the lock the folder is
+        # checked again, no write of ours is under way, and the temporaries of writes that a
+        # crash interrupted can go.
+        self.lock = RunLock(self.out)
+        self.writes = any(c.writes_run_folder for c in self.callbacks)
+        if self.writes:
+            self.lock.acquire()
+            check_run_dir(self.out, resume)
+            remove_temporaries(self.out, ATOMIC_FILES)
         self.root, self.tuples = data.root, data.tuples
         self.val_sets, self.sampler = data.val_sets, data.sampler
         self.resumed_from: int | None = None
@@ -142,7 +159,6 @@ class Trainer:
         )
         #: Set after a step when it is the run's last (``max_steps`` reached).
         self.stopping = False
-        self.callbacks = self.default_callbacks() if callbacks is None else list(callbacks)
 
     def default_callbacks(self) -> list[Callback]:
         """Rank 0's log.jsonl, TensorBoard, progress bar (with ``progress``) and checkpoints,
@@ -366,7 +382,12 @@ class Trainer:
         :mod:`transloc3d.train.callbacks`)."""
         st = self.state
         initial = last_val = None
-        self.stopping = False
+        start_step = st.step
+        self.stopping = self.max_steps is not None and st.step >= self.max_steps
+        if self.resumed_from is not None and (self.stopping or self.finished()):
+            return self._summary(initial, last_val, start_step)  # nothing to do: nothing written
+        if self.writes:
+            self.lock.acquire()
         try:
             self._notify("on_fit_start")
             if self.resumed_from is None:
@@ -393,8 +414,12 @@ class Trainer:
         finally:
             self.close()
             self._notify("on_fit_end")
+            self.lock.release()
         D.barrier()
-        converged = self.validation.converged(st)
+        return self._summary(initial, last_val, start_step)
+
+    def _summary(self, initial, last_val, start_step: int) -> TrainSummary:
+        st = self.state
         return TrainSummary(
             self.out,
             st.step,
@@ -404,7 +429,8 @@ class Trainer:
             initial,
             last_val,
             self.finished(),
-            converged,
+            self.validation.converged(st),
+            st.step - start_step,
         )
 
     def close(self) -> None:

@@ -7,6 +7,7 @@ then moved into place with ``os.replace``, which is atomic on POSIX file systems
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
@@ -38,7 +39,7 @@ def atomic_path(dest: str | os.PathLike) -> Iterator[Path]:
     """
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    fd, tmp = tempfile.mkstemp(prefix=temporary_prefix(dest.name), suffix=".tmp", dir=dest.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -47,9 +48,34 @@ def atomic_path(dest: str | os.PathLike) -> Iterator[Path]:
             os.fsync(fh.fileno())
         os.replace(tmp_path, dest)
         _fsync_dir(dest.parent)
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            raise OSError(
+                errno.ENOSPC,
+                f"no space left on device writing {dest.name} (the previous one, if any, is kept)",
+                str(dest),
+            ) from None
+        raise
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def temporary_prefix(name: str) -> str:
+    """The prefix of the temporary files :func:`atomic_path` writes beside ``name`` (a run
+    killed during a write leaves one: :func:`remove_temporaries` cleans them)."""
+    return f".{name}."
+
+
+def remove_temporaries(folder: str | os.PathLike, names) -> int:
+    """Remove the temporary files that interrupted atomic writes of ``names`` left in
+    ``folder``; returns how many. Only call it while no write of those names is running."""
+    removed = 0
+    for name in names:
+        for p in Path(folder).glob(f"{temporary_prefix(name)}*.tmp"):
+            p.unlink(missing_ok=True)
+            removed += 1
+    return removed
 
 
 def atomic_write_bytes(dest: str | os.PathLike, data: bytes) -> None:
