@@ -105,6 +105,30 @@ def memory_in_child(script: str, *args: object) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+def fresh_process_memory(script: str, device: torch.device, in_process, *args) -> dict:
+    """A row's peak memory, measured where it is exact: on CUDA in this process
+    (``in_process(*args)``, the allocator's own statistics), on CPUs in a fresh process
+    (:func:`memory_in_child` of ``script``, whose ``--memory-row ARGS`` calls ``in_process``)."""
+    if device.type == "cuda":
+        return in_process(*args)
+    return memory_in_child(script, *args)
+
+
+def warm_peak_mib(fn: Callable[[], object], device: torch.device, warmup: int) -> float | None:
+    """:func:`peak_memory_mib` of one call of ``fn`` after ``warmup`` calls (which fault in the
+    pages a long run pays for once)."""
+    for _ in range(warmup):
+        fn()
+    return peak_memory_mib(fn, device)
+
+
+def set_pct_of_peak(row: dict, peak: float, rates: dict[str, str]) -> None:
+    """``row[pct] = 100 * row[rate] / peak`` for each ``rate -> pct`` of ``rates``: a row's
+    GFLOP/s as shares of the run's GEMM peak."""
+    for rate, pct in rates.items():
+        row[pct] = 100 * row[rate] / peak
+
+
 def gemm_peak_gflops(device: torch.device, n: int = 4096, reps: int = 5) -> float:
     """fp32 GEMM throughput of this machine, in GFLOP/s: the best of ``reps`` n^3 matmuls."""
     a = torch.randn(n, n, device=device)

@@ -18,6 +18,7 @@ benchmarks/results/model[_DEVICE].json.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
@@ -31,19 +32,26 @@ from common import (  # noqa: E402
     PeakReadings,
     batch_of,
     environment,
+    fresh_process_memory,
     load_real_submaps,
-    memory_in_child,
-    peak_memory_mib,
+    set_pct_of_peak,
     time_reps,
     timeit,
+    warm_peak_mib,
     write_json,
 )
+from targets import TARGETS  # noqa: E402
 from transloc3d.models import build_model, count_flops  # noqa: E402
 from transloc3d.sparse import collate  # noqa: E402
 from transloc3d.utils.runtime import exact_rss_mode, tune_allocator  # noqa: E402
 
 MODELS = ("transloc3d", "minkloc3d")
-TARGET = 0.35  # of the GEMM peak: TransLoc3D inference at batch 16
+TARGET = TARGETS["model"]["transloc3d_batch16_pct_of_gemm_peak_min"] / 100  # of the GEMM peak
+#: The GFLOP/s fields of a row and the percentages of the GEMM peak they give.
+PCT_FIELDS = {
+    "gflop_per_s": "pct_of_gemm_peak",
+    "gflop_per_s_best_rep": "pct_of_gemm_peak_best_rep",
+}
 
 
 def embed_fn(model, clouds):
@@ -104,14 +112,8 @@ def bench_inference(model, clouds, device, reps, peak):
         "gflop_per_s": flops / t_forward / 1e9,
         "gflop_per_s_best_rep": flops / t_best / 1e9,
     }
-    set_pct(row, peak)
+    set_pct_of_peak(row, peak, PCT_FIELDS)
     return row
-
-
-def set_pct(row: dict, peak: float) -> None:
-    """The row's percentages of the GEMM peak ``peak``."""
-    row["pct_of_gemm_peak"] = 100 * row["gflop_per_s"] / peak
-    row["pct_of_gemm_peak_best_rep"] = 100 * row["gflop_per_s_best_rep"] / peak
 
 
 def bench_train(model, clouds, device, reps):
@@ -121,23 +123,14 @@ def bench_train(model, clouds, device, reps):
     return {"kind": "train", "batch": len(clouds), "step_s": t, "clouds_per_s": len(clouds) / t}
 
 
-def memory_row(name: str, kind: str, batch: int, device: torch.device) -> float | None:
+def memory_row(name: str, kind: str, batch: int, device: str = "cpu") -> dict:
     """Peak memory (MiB) that one call of a row adds, after warm-up calls, in this process."""
+    device = torch.device(device)
     torch.manual_seed(0)
     model = build_model(name).to(device)
     clouds = batch_of([c.to(device) for c in load_real_submaps()], batch)
     fn = embed_fn(model, clouds) if kind == "inference" else train_step_fn(model, clouds)
-    for _ in range(1 if kind == "inference" else 2):
-        fn()
-    return peak_memory_mib(fn, device)
-
-
-def memory_in_fresh_process(name: str, kind: str, batch: int, device: torch.device):
-    """:func:`memory_row` in a new Python process on CPUs (common.memory_in_child); on CUDA the
-    allocator's own peak statistics are exact in-process."""
-    if device.type == "cuda":
-        return memory_row(name, kind, batch, device)
-    return memory_in_child(__file__, name, kind, batch)["peak_mem_mib"]
+    return {"peak_mem_mib": warm_peak_mib(fn, device, 1 if kind == "inference" else 2)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,11 +144,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     if args.memory_row:
-        # A child of memory_in_fresh_process: RSS tracks live memory from the first allocation.
+        # A child of fresh_process_memory: RSS tracks live memory from the first allocation.
         exact_rss_mode()
         name, kind, batch = args.memory_row
-        mib = memory_row(name, kind, int(batch), torch.device("cpu"))
-        print(json.dumps({"peak_mem_mib": mib}))
+        print(json.dumps(memory_row(name, kind, int(batch))))
         return 0
     device = torch.device(args.device)
     # Both engines (and every model) are timed under the same allocator settings.
@@ -201,12 +193,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     for row in rows:
         if row["kind"] == "inference":
-            set_pct(row, peaks.peak)
-    # After every timing, each in a fresh process (see memory_in_fresh_process).
+            set_pct_of_peak(row, peaks.peak, PCT_FIELDS)
+    # After every timing, each in a fresh process (see common.fresh_process_memory).
+    in_process = functools.partial(memory_row, device=device.type)
     for row in rows:
-        row["peak_mem_mib"] = mem = memory_in_fresh_process(
-            row["model"], row["kind"], row["batch"], device
-        )
+        row["peak_mem_mib"] = mem = fresh_process_memory(
+            __file__, device, in_process, row["model"], row["kind"], row["batch"]
+        )["peak_mem_mib"]
         shown = "n/a" if mem is None else f"+{mem:.0f} MiB"
         print(f"{row['model']:>10} {row['kind']} batch {row['batch']}: peak memory {shown}")
     at16 = [

@@ -31,6 +31,7 @@ from common import (  # noqa: E402
     load_real_submaps,
     memory_in_child,
     peak_memory_mib,
+    set_pct_of_peak,
     time_reps,
     timeit,
     write_json,
@@ -74,13 +75,17 @@ def _spconv_layer(k: int, s: int, cin: int, device):
     return layer.to(device)
 
 
+#: The GFLOP/s fields of a row and the percentages of the GEMM peak they give.
+PCT_FIELDS = {
+    "forward_gflops": "forward_pct_of_gemm_peak",
+    "forward_backward_gflops": "forward_backward_pct_of_gemm_peak",
+    "forward_backward_gflops_best_rep": "forward_backward_pct_of_gemm_peak_best_rep",
+}
+
+
 def set_pct(row: dict, peak: float) -> None:
-    """The row's percentages of the GEMM peak ``peak``."""
-    row["forward_pct_of_gemm_peak"] = 100 * row["forward_gflops"] / peak
-    row["forward_backward_pct_of_gemm_peak"] = 100 * row["forward_backward_gflops"] / peak
-    row["forward_backward_pct_of_gemm_peak_best_rep"] = (
-        100 * row["forward_backward_gflops_best_rep"] / peak
-    )
+    """The row's shares of the GEMM peak, and the time its GEMMs would take at the peak."""
+    set_pct_of_peak(row, peak, PCT_FIELDS)
     flops = 2 * row["pairs"] * row["in_channels"] * row["out_channels"]
     row["forward_gemms_at_peak_ms"] = flops / (peak * 1e9) * 1e3
 

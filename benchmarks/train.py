@@ -75,11 +75,13 @@ from common import (  # noqa: E402
     RESULTS,
     PeakReadings,
     environment,
-    memory_in_child,
+    fresh_process_memory,
     peak_memory_mib,
+    set_pct_of_peak,
     sync,
     write_json,
 )
+from targets import TARGETS  # noqa: E402
 from transloc3d.models import count_flops  # noqa: E402
 from transloc3d.sparse import collate  # noqa: E402
 from transloc3d.train.config import DataConfig, MultiStageConfig, config_from_mapping  # noqa: E402
@@ -92,9 +94,9 @@ from transloc3d.utils.runtime import (  # noqa: E402
 )
 
 MODELS = ("transloc3d", "minkloc3d")
-#: Issue 13's targets.
-TARGET_OUTSIDE_SHARE = 0.10  # at most, at batch 32 with the default workers (both models)
-TARGET_PCT_OF_PEAK = 40.0  # at least, TransLoc3D's training step at batch 32
+#: The targets (benchmarks/targets.yaml).
+TARGET_OUTSIDE_SHARE = TARGETS["train"]["outside_network_share_max"]
+TARGET_PCT_OF_PEAK = TARGETS["train"]["transloc3d_batch32_pct_of_gemm_peak_min"]
 #: The sampler's batch size of the pieces of composed batches.
 PIECE = 32
 PARTS = ("wait", "masks", "collate", "network_forward", "loss", "network_backward", "optimizer")
@@ -345,10 +347,17 @@ def bench_row(args, model: str, batch: int, multistage: bool, chunk: int, warmup
     }
 
 
+#: The GFLOP/s fields of a row and the percentages of the GEMM peak they give.
+PCT_FIELDS = {
+    "gflop_per_s": "pct_of_gemm_peak",
+    "gflop_per_s_best_step": "pct_of_gemm_peak_best_step",
+    "network_gflop_per_s": "network_pct_of_gemm_peak",
+}
+
+
 def set_pct(row: dict, peak: float) -> None:
-    row["pct_of_gemm_peak"] = 100 * row["gflop_per_s"] / peak
-    row["pct_of_gemm_peak_best_step"] = 100 * row["gflop_per_s_best_step"] / peak
-    row["network_pct_of_gemm_peak"] = 100 * row["network_gflop_per_s"] / peak
+    """The row's shares of the GEMM peak, and its profile's split and GEMM ceiling."""
+    set_pct_of_peak(row, peak, PCT_FIELDS)
     prof = row.get("profile")
     if prof:
         sec = prof["seconds"]
@@ -383,11 +392,17 @@ def row_warmup(args, multistage: bool) -> int:
 
 
 def memory_in_fresh_process(args, model, batch, multistage, chunk):
-    if args.device != "cpu":
-        return memory_row(args, model, batch, multistage, chunk)
+    """:func:`memory_row` where it is exact (common.fresh_process_memory)."""
     extra = ["--root", args.root, "--setting", args.setting, "--threads", args.threads]
     extra += ["--warmup", row_warmup(args, multistage)]
-    return memory_in_child(__file__, model, batch, int(multistage), chunk, *extra)["peak_mem_mib"]
+
+    def in_process(model, batch, multistage, chunk, *_):
+        return {"peak_mem_mib": memory_row(args, model, batch, bool(multistage), chunk)}
+
+    row = (model, batch, int(multistage), chunk, *extra)
+    return fresh_process_memory(__file__, torch.device(args.device), in_process, *row)[
+        "peak_mem_mib"
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
