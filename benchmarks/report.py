@@ -429,7 +429,41 @@ def query_startup_table(payload: dict) -> str:
     return "\n".join(lines)
 
 
+def reliability_table(payload: dict) -> str:
+    """benchmarks/reliability.py: the fault-injection classes, the fuzz, embed's memory."""
+    env, fz = payload["environment"], payload["fuzz"]
+    lines = [
+        f"`{env['command']}` ({env['date'][:10]}): {_cpu(env)}, torch {env['torch']}",
+        "",
+        "| class | tries | held | did not hold |",
+        "|---|---|---|---|",
+    ]
+    for c in payload["classes"]:
+        lines.append(
+            f"| {c['class']} | {c['tries']} | {c['held']} | {', '.join(c['not_held']) or '—'} |"
+        )
+    lines += [
+        "",
+        f"Crafted index files ({fz['per_kind']} per kind, flat / IVF / HNSW, valid checksums): "
+        f"{fz.get('tries', 0)} tried, {fz.get('refused', 0)} refused naming the file, "
+        f"{fz.get('loaded', 0)} loaded and searched, "
+        f"{'no crash' if fz['returncode'] == 0 else 'the fuzz process failed'}.",
+        "",
+        "| model | points in one cloud | `embed` | peak memory added |",
+        "|---|---|---|---|",
+    ]
+    for r in payload["embed"]:
+        if r["returncode"] != 0:
+            verdict, mem = f"crashed (exit {r['returncode']})", "—"
+        else:
+            verdict = "refused (above max_points_per_cloud)" if r["refused"] else "embedded"
+            mem = f"{r['peak_added_mib']:.0f} MiB"
+        lines.append(f"| {r['model']} | {r['points']:,} | {verdict} | {mem} |")
+    return "\n".join(lines)
+
+
 RENDERERS = {
+    "reliability": reliability_table,
     "frames": frames_table,
     "query_startup": query_startup_table,
     "retrieval": retrieval_table,

@@ -622,3 +622,14 @@ def test_public_functions_and_classes_have_docstrings():
     missing = public_objects_without_docstring()
     new = sorted(missing - KNOWN_MISSING)
     assert not new, "public functions / classes without a docstring:\n  " + "\n  ".join(new)
+
+
+def test_every_guarantee_names_tests_that_exist():
+    page = (DOCS / "guarantees.md").read_text(encoding="utf-8")
+    named = re.findall(r"`(tests/[\w/]+\.py)::(\w+)`", page)
+    assert len(named) >= 20
+    for file, test in named:
+        source = (REPO / file).read_text(encoding="utf-8")
+        assert re.search(rf"^def {test}\(", source, re.M), f"guarantees.md: no {file}::{test}"
+    for section in page.split("\n## ")[1:]:  # every promise is held to tests
+        assert "tests/" in section, section.splitlines()[0]

@@ -35,6 +35,10 @@ class PlaceRecognitionNet(nn.Module):
     #: :meth:`embed` refuses clouds reaching beyond this (the submaps lie in [-1, 1]; training
     #: augmentation moves points a few hundredths beyond): a scan in metres is no submap.
     max_abs_coordinate: float = 1.5
+    #: :meth:`embed` refuses clouds of more points than this (16 benchmark submaps' worth): the
+    #: networks see a whole cloud at once, so memory grows with its size (measured in
+    #: docs/results.md, reliability); a larger cloud is no submap of the benchmark's kind.
+    max_points_per_cloud: int = 65536
     #: Set by :func:`transloc3d.models.load_model`: the checkpoint's hash (config and weights).
     checkpoint_hash: str | None = None
 
@@ -100,13 +104,20 @@ class PlaceRecognitionNet(nn.Module):
         under ``torch.inference_mode()`` and in eval mode (running BN statistics, so each
         descriptor depends on its own cloud only); the previous train/eval mode is restored.
         A cloud with a coordinate beyond :attr:`max_abs_coordinate` is refused: raw metres
-        must first become a submap (:func:`transloc3d.data.lidar.preprocess.preprocess_points`).
+        must first become a submap (:func:`transloc3d.data.lidar.preprocess.preprocess_points`);
+        so is one of more than :attr:`max_points_per_cloud` points, before any memory is taken.
         """
         clouds = list(clouds)
         if not clouds:
             raise InputError("embed needs at least one cloud")
         for i, c in enumerate(clouds):
             c = torch.as_tensor(c)
+            if c.ndim == 2 and len(c) > self.max_points_per_cloud:
+                raise InputError(
+                    f"cloud {i}: {len(c)} points, more than max_points_per_cloud = "
+                    f"{self.max_points_per_cloud} (a submap has 4096): resample it first, e.g. "
+                    "with transloc3d.data.lidar.preprocess.preprocess_points"
+                )
             if c.numel() and bool(torch.isfinite(c).all()):
                 extent = float(c.abs().max())
                 if extent > self.max_abs_coordinate:
