@@ -10,20 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
-from transloc3d.retrieval.index import (
-    IndexHeader,
-    IndexSpec,
-    PlaceIndex,
-    PlaceIndexError,
-    _payload_sha256,
-)
+from transloc3d.retrieval.index import IndexSpec, PlaceIndex
+from transloc3d.retrieval.index_file import IndexHeader, PlaceIndexError, payload_sha256
 
 FIELDS = [f for f in IndexHeader.__dataclass_fields__ if f not in ("schema", "version")]
 VALUES = [-1, 0, 1, 3, 10**12, 2.5, "x", "", None, [], {}, [1, 2], {"a": 1}, True, "nan"]
 
 
 def write(path: Path, header: dict, blob: np.ndarray, pos: np.ndarray, meta: bytes) -> None:
-    header = {**header, "payload_sha256": _payload_sha256(blob, pos, meta)}
+    header = {**header, "payload_sha256": payload_sha256(blob, pos, meta)}
     np.savez(
         path,
         header=np.frombuffer(json.dumps(header).encode(), np.uint8),

@@ -12,7 +12,7 @@ _EXPORTS = {
     "EntryMeta": "transloc3d.retrieval.index",
     "IndexSpec": "transloc3d.retrieval.index",
     "PlaceIndex": "transloc3d.retrieval.index",
-    "PlaceIndexError": "transloc3d.retrieval.index",
+    "PlaceIndexError": "transloc3d.retrieval.index_file",
     "PlaceMatch": "transloc3d.retrieval.index",
     "CloudError": "transloc3d.retrieval.recognizer",
     "PlaceRecognizer": "transloc3d.retrieval.recognizer",

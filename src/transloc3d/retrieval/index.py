@@ -3,47 +3,27 @@
 Kinds: ``flat`` (exact, ``IndexFlatL2``, the default), ``ivf`` (``IndexIVFFlat``: k-means
 lists, ``nprobe`` of them searched) and ``hnsw`` (``IndexHNSWFlat``: a proximity graph). Entry
 ids are their insertion order. Distances are Euclidean (faiss returns squared L2; we report the
-root).
-
-On disk an index is one ``.npz`` file (``np.savez``, loaded with ``allow_pickle=False``, so
-loading never runs code from the file) holding:
-
-- ``header``: UTF-8 JSON bytes: schema and version, the model's hash (its config) and the
-  checkpoint's hash (config and weights), the descriptor size, the kind and its parameters, the
-  preprocessing of raw scans (or null; its ``frame`` is the frame convention of the entries),
-  the match threshold (or null) and where it came from, the entry count and a SHA-256 of the
-  payload;
-- ``index``: the bytes of ``faiss.serialize_index``; ``positions``: (n, d) float64;
-  ``metadata``: UTF-8 JSON bytes, one object per entry (run, timestamp, file, extra).
-
-The checksum is verified before faiss reads a byte, so a truncated or corrupt file is a clear
-error, never a crash inside faiss. Writes are atomic (temporary file + rename).
+root). The file an index is saved to, and how it is checked when read:
+:mod:`transloc3d.retrieval.index_file`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
-import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from transloc3d.data.lidar.preprocess import SubmapPreprocess
-from transloc3d.errors import InputError, MissingFileError
-from transloc3d.utils.io import atomic_path
-
-SCHEMA = "transloc3d.place_index"
-#: 2 added the match threshold; version 1 files are read as having none.
-SCHEMA_VERSION = 2
-READABLE_VERSIONS = (1, 2)
-KINDS = ("flat", "ivf", "hnsw")
-
-
-class PlaceIndexError(InputError):
-    """An index file or an operation on an index that cannot be used; the message names it."""
+from transloc3d.errors import InputError
+from transloc3d.retrieval.index_file import (
+    KINDS,
+    IndexHeader,
+    PlaceIndexError,
+    read_index_file,
+    write_index_file,
+)
 
 
 def _faiss():
@@ -161,37 +141,6 @@ class PlaceMatch:
             "position": self.position.tolist(),
             **self.meta.to_dict(),
         }
-
-
-@dataclass
-class IndexHeader:
-    """The schema header of an index file."""
-
-    model_hash: str
-    checkpoint_hash: str
-    descriptor_size: int
-    kind: str
-    params: dict
-    preprocess: dict | None
-    position_dims: int
-    count: int = 0
-    model_config: dict | None = None
-    match_threshold: float | None = None
-    match_threshold_source: str = ""
-    payload_sha256: str = ""
-    schema: str = SCHEMA
-    version: int = SCHEMA_VERSION
-
-    def to_json(self) -> bytes:
-        return json.dumps(asdict(self), sort_keys=True).encode()
-
-
-def _payload_sha256(index_bytes: np.ndarray, positions: np.ndarray, metadata: bytes) -> str:
-    h = hashlib.sha256()
-    for part in (index_bytes.tobytes(), np.ascontiguousarray(positions, "<f8").tobytes(), metadata):
-        h.update(len(part).to_bytes(8, "little"))
-        h.update(part)
-    return h.hexdigest()
 
 
 class PlaceIndex:
@@ -455,7 +404,8 @@ class PlaceIndex:
         )
 
     def save(self, path: str | os.PathLike | None = None) -> Path:
-        """Write the index to ``path`` (default: where it was loaded from) atomically."""
+        """Write the index to ``path`` (default: where it was loaded from) atomically
+        (:func:`~transloc3d.retrieval.index_file.write_index_file`)."""
         path = Path(path) if path is not None else self.path
         if path is None:
             raise InputError("save: no path given and the index was not loaded from a file")
@@ -468,72 +418,24 @@ class PlaceIndex:
             if index is not None
             else np.zeros(0, dtype=np.uint8)
         )
-        meta = json.dumps([m.to_dict() for m in self.metadata]).encode()
-        header = self.header()
-        header.payload_sha256 = _payload_sha256(blob, self.positions, meta)
-        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-            np.savez(
-                fh,
-                header=np.frombuffer(header.to_json(), dtype=np.uint8),
-                index=blob,
-                positions=np.ascontiguousarray(self.positions, "<f8"),
-                metadata=np.frombuffer(meta, dtype=np.uint8),
-            )
-        self.path = path
-        return path
+        metadata = [m.to_dict() for m in self.metadata]
+        self.path = write_index_file(path, self.header(), blob, self.positions, metadata)
+        return self.path
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> PlaceIndex:
-        """Read an index file; a missing, truncated, corrupt or foreign file raises naming it."""
+        """Read an index file (validated by
+        :func:`~transloc3d.retrieval.index_file.read_index_file`); a missing, truncated,
+        corrupt or foreign file raises naming it."""
         path = Path(path)
-        if not path.is_file():
-            raise MissingFileError(f"{path}: index file not found")
-        size = path.stat().st_size
+        f = read_index_file(path)
+        header = f.header
         try:
-            with np.load(path, allow_pickle=False) as z:
-                missing = {"header", "index", "positions", "metadata"} - set(z.files)
-                if missing:
-                    raise PlaceIndexError(
-                        f"{path}: not a transloc3d place index (lacks {', '.join(sorted(missing))})"
-                    )
-                arrays = {k: z[k] for k in ("header", "index", "positions", "metadata")}
-        except PlaceIndexError:
-            raise
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-            raise PlaceIndexError(
-                f"{path}: not a readable place index ({size} bytes; truncated or corrupt?): "
-                f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
-            ) from None
-        try:
-            head = json.loads(arrays["header"].tobytes().decode())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise PlaceIndexError(f"{path}: unreadable index header ({exc})") from None
-        if not isinstance(head, dict) or head.get("schema") != SCHEMA:
-            raise PlaceIndexError(f"{path}: not a transloc3d place index (schema {SCHEMA})")
-        if head.get("version") not in READABLE_VERSIONS:
-            raise PlaceIndexError(
-                f"{path}: index schema version {head.get('version')!r}, this transloc3d reads "
-                f"{', '.join(map(str, READABLE_VERSIONS))}"
-            )
-        try:
-            header = IndexHeader(**head)
-        except TypeError as exc:
-            raise PlaceIndexError(f"{path}: malformed index header ({exc})") from None
-        _check_header_types(header, path)
-        blob, pos, meta = arrays["index"], arrays["positions"], arrays["metadata"]
-        if blob.dtype != np.uint8 or meta.dtype != np.uint8 or pos.dtype != np.float64:
-            raise PlaceIndexError(f"{path}: index arrays have unexpected types (corrupt?)")
-        if _payload_sha256(blob, pos, meta.tobytes()) != header.payload_sha256:
-            raise PlaceIndexError(
-                f"{path}: the index payload does not match its checksum (corrupt or truncated)"
-            )
-        try:
-            spec = IndexSpec.from_header(header.kind, header.params)
             out = cls(
                 header.descriptor_size,
                 model_hash=header.model_hash,
                 checkpoint_hash=header.checkpoint_hash,
-                spec=spec,
+                spec=IndexSpec.from_header(header.kind, header.params),
                 preprocess=header.preprocess,
                 position_dims=header.position_dims,
                 model_config=header.model_config,
@@ -543,29 +445,16 @@ class PlaceIndex:
         except (TypeError, ValueError) as exc:
             raise PlaceIndexError(f"{path}: malformed index header ({exc})") from None
         out.path = path
-        count = header.count
-        if pos.ndim != 2 or pos.shape != (count, header.position_dims):
-            raise PlaceIndexError(
-                f"{path}: positions of shape {pos.shape}, the header says "
-                f"({count}, {header.position_dims})"
-            )
-        if not np.isfinite(pos).all():
-            raise PlaceIndexError(f"{path}: non-finite positions")
-        out.positions = pos
-        out.metadata = _read_metadata(meta, count, path)
-        if count == 0:
-            if len(blob):
-                raise PlaceIndexError(
-                    f"{path}: an index of 0 entries with {len(blob)} bytes of data"
-                )
-            return out
-        _check_faiss_blob(blob, header, path)
-        try:
-            out._index = _faiss().deserialize_index(blob)
-        except RuntimeError as exc:  # faiss's own checks of what it reads
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise PlaceIndexError(f"{path}: faiss cannot read the index ({first})") from None
-        out._apply_search_params()
+        out.positions = f.positions
+        out.metadata = [EntryMeta.from_value(m) for m in f.metadata]
+        if header.count:
+            try:
+                out._index = _faiss().deserialize_index(f.blob)
+            except RuntimeError as exc:  # faiss's own checks of what it reads
+                text = str(exc).strip()
+                first = text.splitlines()[0] if text else type(exc).__name__
+                raise PlaceIndexError(f"{path}: faiss cannot read the index ({first})") from None
+            out._apply_search_params()
         return out
 
     # --- devices ------------------------------------------------------------------------------
@@ -584,87 +473,6 @@ class PlaceIndex:
             self._gpu_res = faiss.StandardGpuResources()
             self._index = faiss.index_cpu_to_gpu(self._gpu_res, device, self._index)
         return self
-
-
-#: The types of the header's fields (a crafted file must not reach faiss or numpy with others).
-_HEADER_TYPES = {
-    "model_hash": str,
-    "checkpoint_hash": str,
-    "descriptor_size": int,
-    "kind": str,
-    "params": dict,
-    "preprocess": (dict, type(None)),
-    "position_dims": int,
-    "count": int,
-    "model_config": (dict, type(None)),
-    "match_threshold": (int, float, type(None)),
-    "match_threshold_source": str,
-    "payload_sha256": str,
-}
-#: faiss's four-character code of each kind's serialised index.
-_FOURCC = {"flat": b"IxF2", "ivf": b"IwFl", "hnsw": b"IHNf"}
-#: faiss's index header: fourcc, d (int32), ntotal (int64), two int64, is_trained, metric.
-_FAISS_HEADER = 4 + 4 + 8 + 8 + 8 + 1 + 4
-
-
-def _check_header_types(header: IndexHeader, path: Path) -> None:
-    for name, types in _HEADER_TYPES.items():
-        value = getattr(header, name)
-        if not isinstance(value, types) or isinstance(value, bool):
-            raise PlaceIndexError(
-                f"{path}: malformed index header: {name} = {value!r} ({type(value).__name__})"
-            )
-    for name in ("descriptor_size", "position_dims"):
-        if getattr(header, name) < 1:
-            raise PlaceIndexError(f"{path}: malformed index header: {name} must be positive")
-    if header.count < 0 or header.kind not in KINDS:
-        raise PlaceIndexError(
-            f"{path}: malformed index header: count {header.count}, kind {header.kind!r}"
-        )
-
-
-def _read_metadata(meta: np.ndarray, count: int, path: Path) -> list[EntryMeta]:
-    """The per-entry metadata: a JSON list of ``count`` objects, each refused naming it."""
-    try:
-        metas = json.loads(meta.tobytes().decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise PlaceIndexError(f"{path}: unreadable metadata ({exc})") from None
-    if not isinstance(metas, list) or len(metas) != count:
-        n = len(metas) if isinstance(metas, list) else type(metas).__name__
-        raise PlaceIndexError(f"{path}: metadata of {n} entries, the header says {count}")
-    out = []
-    for i, m in enumerate(metas):
-        bad = not isinstance(m, dict) or not isinstance(m.get("extra", {}), dict)
-        bad = bad or not isinstance(m.get("run", ""), str) or not isinstance(m.get("file", ""), str)
-        ts = m.get("timestamp") if isinstance(m, dict) else None
-        if bad or not (ts is None or (isinstance(ts, int) and not isinstance(ts, bool))):
-            raise PlaceIndexError(f"{path}: metadata of entry {i} is malformed: {str(m)[:80]}")
-        out.append(EntryMeta.from_value(m))
-    return out
-
-
-def _check_faiss_blob(blob: np.ndarray, header: IndexHeader, path: Path) -> None:
-    """The faiss bytes must be an index of the header's kind, size and count before faiss
-    reads them (for ``flat``, whose layout is fixed, their exact length too)."""
-    raw = blob.tobytes()
-    if blob.ndim != 1 or len(raw) < _FAISS_HEADER:
-        raise PlaceIndexError(f"{path}: the faiss part has {len(raw)} bytes: not an index")
-    if raw[:4] != _FOURCC[header.kind]:
-        raise PlaceIndexError(
-            f"{path}: the faiss part is a {raw[:4]!r} index, the header says {header.kind}"
-        )
-    d = int(np.frombuffer(raw[4:8], "<i4")[0])
-    ntotal = int(np.frombuffer(raw[8:16], "<i8")[0])
-    if (d, ntotal) != (header.descriptor_size, header.count):
-        raise PlaceIndexError(
-            f"{path}: faiss index of {ntotal} x {d} but the header says {header.count} x "
-            f"{header.descriptor_size}"
-        )
-    expected = _FAISS_HEADER + 8 + 4 * d * ntotal
-    if header.kind == "flat" and len(raw) != expected:
-        raise PlaceIndexError(
-            f"{path}: a flat index of {ntotal} x {d} is {expected} bytes, not {len(raw)}"
-        )
 
 
 def _check_threshold(value) -> float:
