@@ -231,7 +231,7 @@ def _epochs_note(runs: list[dict]) -> str:
 
 
 def accuracy_table(payload: dict) -> str:
-    """benchmarks/accuracy.py: test AR@1 per variant over seeds, against the reference."""
+    """benchmarks/studies/accuracy.py: test AR@1 per variant over seeds, against the reference."""
     env = payload["environment"]
     ds = payload["dataset"]
     snap = payload.get("snapshot") if payload.get("unfinished") else None

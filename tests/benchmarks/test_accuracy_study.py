@@ -1,4 +1,4 @@
-"""The accuracy studies' statistics (benchmarks/accuracy.py), on hand-worked seeds."""
+"""The accuracy studies' statistics (benchmarks/studies/accuracy.py), on hand-worked seeds."""
 
 import math
 import sys
@@ -7,7 +7,9 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks" / "studies"))
 import accuracy  # noqa: E402
+
 import report  # noqa: E402
 
 
@@ -44,7 +46,11 @@ STUDY = {
     "dataset": {"root": "d", "test_set": "synthetic"},
     "variants": {"TransLoc3D": [], "MinkLoc3D": ["model=minkloc3d"]},
     "reference": "TransLoc3D",
-    "environment": {"command": "python benchmarks/accuracy.py full", "torch": "2", "device": "cpu"},
+    "environment": {
+        "command": "python benchmarks/studies/accuracy.py full",
+        "torch": "2",
+        "device": "cpu",
+    },
 }
 
 
@@ -199,7 +205,7 @@ def test_snapshots_merge_with_finished_rows_and_never_replace_them(tmp_path):
 
     out = tmp_path / "full.json"
     assert accuracy.record_run(out, "MinkLoc3D", 0, _row(60.0), STUDY)
-    snap = {"command": "python benchmarks/accuracy.py full --snapshot", "started": "T1"}
+    snap = {"command": "python benchmarks/studies/accuracy.py full --snapshot", "started": "T1"}
     assert accuracy.record_run(
         out, "TransLoc3D", 0, _row(30.0, False, 12), STUDY | {"snapshot": snap}
     )
@@ -238,7 +244,10 @@ def test_unfinished_rows_get_no_verdict():
 
 def test_table_marks_runs_still_training():
     runs = {"TransLoc3D": {"0": _row(30.0, False, 12)}, "MinkLoc3D": {"0": _row(60.0)}}
-    snap = {"command": "python benchmarks/accuracy.py full --snapshot", "started": "2026-12-17"}
+    snap = {
+        "command": "python benchmarks/studies/accuracy.py full --snapshot",
+        "started": "2026-12-17",
+    }
     payload = STUDY | {
         "runs": runs,
         "summary": accuracy.summarise(runs),
@@ -248,7 +257,7 @@ def test_table_marks_runs_still_training():
     rows = report.accuracy_table(payload).splitlines()
     assert rows[0].endswith(
         "; rows not finished: their best.pt as of 2026-12-17 "
-        "(`python benchmarks/accuracy.py full --snapshot`)"
+        "(`python benchmarks/studies/accuracy.py full --snapshot`)"
     )
     assert rows[4].startswith("| TransLoc3D |")
     assert rows[4].endswith("| 10.0 (12 of at most 40; **not finished**) |")

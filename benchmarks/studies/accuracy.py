@@ -1,19 +1,19 @@
 """Accuracy studies (issue 15): the paper's ablations, and TransLoc3D against MinkLoc3D.
 
-    python benchmarks/accuracy.py ablations --root DATA --runs DIR [--seeds 0 1 2] [--variants ...]
-    python benchmarks/accuracy.py full --root DATA_FULL --runs DIR
-    python benchmarks/accuracy.py full --root DATA_FULL --runs DIR --snapshot
+    python benchmarks/studies/accuracy.py ablations --root DATA --runs DIR [--seeds ...]
+    python benchmarks/studies/accuracy.py full --root DATA_FULL --runs DIR
+    python benchmarks/studies/accuracy.py full --root DATA_FULL --runs DIR --snapshot
 
 Each (variant, seed) is one ``transloc3d train`` run in its own process, under
 ``DIR/STUDY/VARIANT/seedS``, with the study's recipe (a shipped training config) and the variant's
 model overrides; then its ``best.pt`` (chosen on validation) and its ``init.pt`` (the random
 initial weights) are evaluated on the test runs. Finished runs are kept, unfinished ones resumed,
 so the study can be interrupted and rerun, across sessions if need be. After every run the JSON
-(``benchmarks/results/accuracy_STUDY.json``) is rewritten with what is finished; the README's
-table is rendered from it by ``python benchmarks/report.py --readme README.md``. ``--jobs N``
-trains N runs at once, each with ``threads = cores // N`` (written into its config, and passed
-to a resumed run too: rerun with ``--jobs 1`` once only one run is left, and it resumes on
-all the cores).
+(``benchmarks/results/accuracy_STUDY.json``) is rewritten with what is finished; the tables of
+docs/results.md are rendered from it by ``python benchmarks/report.py --readme
+docs/results.md``. ``--jobs N`` trains N runs at once, each with ``threads = cores // N``
+(written into its config, and passed to a resumed run too: rerun with ``--jobs 1`` once only
+one run is left, and it resumes on all the cores).
 
 ``--snapshot`` trains nothing: it evaluates every started run's ``best.pt`` as it stands, also
 while the study trains it in another process, and records the row marked unfinished (its epochs
@@ -54,11 +54,11 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common import RESULTS, environment, write_json  # noqa: E402
 from transloc3d.utils.config import PACKAGED_CONFIGS  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CONFIGS = PACKAGED_CONFIGS / "train"
 
 #: Study -> (recipe, dataset test set, default seeds, variants: label -> overrides).
