@@ -58,7 +58,7 @@ def _recording(work: Path):
 
 
 def _read_recording(path: Path) -> dict:
-    from transloc3d.data.lidar.formats import read_poses
+    from transloc3d.data.lidar.poses import read_poses
 
     pf = read_poses(path / "poses.tum")
     files = sorted((path / "scans").glob("*.pcd"), key=lambda f: int(f.stem))

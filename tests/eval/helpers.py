@@ -10,8 +10,7 @@ import torch
 
 from tests.recordings import write_pcd  # noqa: F401 (the street tests write PCD through it)
 from transloc3d.data.benchmark.files import write_bin, write_locations_csv
-from transloc3d.data.benchmark.layout import DatasetLayout, FolderSpec
-from transloc3d.data.benchmark.protocol import write_protocol_file
+from transloc3d.data.benchmark.layout import DatasetLayout, FolderSpec, write_protocol_file
 from transloc3d.models import build_model
 from transloc3d.models.checkpoint import save_checkpoint
 

@@ -9,13 +9,8 @@ import numpy as np
 import pytest
 
 from transloc3d.data.lidar.preprocess import SubmapPreprocess
-from transloc3d.retrieval.index import (
-    EntryMeta,
-    IndexSpec,
-    PlaceIndex,
-    PlaceIndexError,
-    default_nlist,
-)
+from transloc3d.retrieval.index import EntryMeta, IndexSpec, PlaceIndex, default_nlist
+from transloc3d.retrieval.index_file import PlaceIndexError
 
 D = 32
 

@@ -9,7 +9,8 @@ import torch
 from tests.eval.helpers import make_checkpoint, place_cloud, street_scan, street_world
 from transloc3d.data.lidar.preprocess import SubmapPreprocess, preprocess_points
 from transloc3d.models.checkpoint import read_checkpoint
-from transloc3d.retrieval.index import PlaceIndex, PlaceIndexError
+from transloc3d.retrieval.index import PlaceIndex
+from transloc3d.retrieval.index_file import PlaceIndexError
 from transloc3d.retrieval.recognizer import CloudError, PlaceRecognizer
 
 WORLD = street_world(np.random.default_rng(0))

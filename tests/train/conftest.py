@@ -8,8 +8,12 @@ import numpy as np
 import pytest
 
 from transloc3d.data.benchmark.files import write_bin, write_locations_csv
-from transloc3d.data.benchmark.layout import DatasetLayout, FolderSpec
-from transloc3d.data.benchmark.protocol import ALL_BUT_LAST, write_protocol_file
+from transloc3d.data.benchmark.layout import (
+    ALL_BUT_LAST,
+    DatasetLayout,
+    FolderSpec,
+    write_protocol_file,
+)
 from transloc3d.train.config import config_from_mapping
 
 SPEC = FolderSpec("submaps", "locations.csv")

@@ -96,7 +96,7 @@ def register(subparsers) -> None:
     q.set_defaults(func=_cmd_prepare_sequence)
 
 
-#: argparse settings of an option taking a pose as 7 numbers (formats.pose_from_values).
+#: argparse settings of an option taking a pose as 7 numbers (poses.pose_from_values).
 POSE_VALUES = {"nargs": 7, "type": float, "metavar": ("X", "Y", "Z", "QX", "QY", "QZ", "QW")}
 
 
@@ -179,6 +179,7 @@ def _print_table(rows: list[tuple], header: tuple) -> None:
 def _cmd_prepare(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from transloc3d.data.benchmark import pickles as classic
     from transloc3d.data.benchmark import protocol as P
     from transloc3d.data.benchmark.files import load_benchmark, validate_bins
 
@@ -212,7 +213,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
             print(f"  split {split}: {len(part)} submaps, runs {', '.join(part.run_names)}")
         if pickles:
             path = Path(pickles) / f"training_queries_{setting.name}.pickle"
-            P.write_classic_training_pickle(path, tuples)
+            classic.write_classic_training_pickle(path, tuples)
             print(f"  wrote {path}")
     for setting in tests:
         sets = P.build_test_sets(root, setting, cache_dir=args.cache_dir)
@@ -223,7 +224,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
         print(f"test {setting.name}: {len(rows)} runs, {len(sets.pairs())} (database, query) pairs")
         _print_table(rows, ("run", "database", "queries"))
         if pickles:
-            for path in P.write_classic_eval_pickles(pickles, sets):
+            for path in classic.write_classic_eval_pickles(pickles, sets):
                 print(f"  wrote {path}")
     return 0
 

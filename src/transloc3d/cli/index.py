@@ -252,7 +252,8 @@ def _describe_index(index) -> list[str]:
 def _query_files(path: Path) -> list[Path]:
     """The clouds of a file or folder, in the order of the numbers in their names where they
     have them (as prepare-sequence orders scans), else by name."""
-    from transloc3d.data.lidar.formats import CLOUD_SUFFIXES, order_scans
+    from transloc3d.data.lidar.formats import CLOUD_SUFFIXES
+    from transloc3d.data.lidar.poses import order_scans
 
     if path.is_dir():
         files = [p for p in path.iterdir() if p.suffix.lower() in CLOUD_SUFFIXES and p.is_file()]
@@ -338,7 +339,7 @@ def _queries(args):
 
 
 def _one_pose(args, count: int):
-    from transloc3d.data.lidar.formats import pose_from_values
+    from transloc3d.data.lidar.poses import pose_from_values
 
     if args.pose is None:
         return None
@@ -349,7 +350,8 @@ def _one_pose(args, count: int):
 
 def _stdin_query(args, line: str):
     """(name, points, pose, prepared) of one line of stdin: a path, optionally its pose."""
-    from transloc3d.data.lidar.formats import pose_from_values, read_cloud
+    from transloc3d.data.lidar.formats import read_cloud
+    from transloc3d.data.lidar.poses import pose_from_values
 
     path, *pose = line.split()
     pose = pose_from_values([float(x) for x in pose], path) if pose else None
@@ -387,7 +389,8 @@ def _print_matches(name: str, ms) -> None:
 def _cmd_query(args: argparse.Namespace) -> int:
     import sys
 
-    from transloc3d.retrieval.index import PlaceIndex, PlaceIndexError
+    from transloc3d.retrieval.index import PlaceIndex
+    from transloc3d.retrieval.index_file import PlaceIndexError
     from transloc3d.retrieval.recognizer import PlaceRecognizer
 
     if (args.cloud is None) != args.stdin:

@@ -28,7 +28,8 @@ from transloc3d.data.lidar.frames import scan_to_frame
 from transloc3d.data.lidar.preprocess import SubmapPreprocess, preprocess_points
 from transloc3d.errors import InputError
 from transloc3d.models.checkpoint import config_hash, read_checkpoint, weights_hash
-from transloc3d.retrieval.index import EntryMeta, IndexSpec, PlaceIndex, PlaceIndexError, PlaceMatch
+from transloc3d.retrieval.index import EntryMeta, IndexSpec, PlaceIndex, PlaceMatch
+from transloc3d.retrieval.index_file import PlaceIndexError
 
 
 class CloudError(InputError):

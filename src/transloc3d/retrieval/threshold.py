@@ -9,7 +9,8 @@ import os
 from transloc3d.data.lidar.sequence_file import load_prepared_sequence
 from transloc3d.errors import InputError
 from transloc3d.eval.loops import LoopClosureResult
-from transloc3d.retrieval.index import PlaceIndex, PlaceIndexError
+from transloc3d.retrieval.index import PlaceIndex
+from transloc3d.retrieval.index_file import PlaceIndexError
 
 
 def save_loop_closure_threshold(result: LoopClosureResult, index_path: str | os.PathLike) -> float:

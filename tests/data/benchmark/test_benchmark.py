@@ -104,7 +104,7 @@ def test_missing_dataset_csv_and_folder(root, tmp_path):
 
 
 def test_unknown_run_in_protocol_names_the_file(root, cli_main):
-    from transloc3d.data.benchmark.protocol import load_protocol_file
+    from transloc3d.data.benchmark.layout import load_protocol_file
 
     ds = root / "mine"
     ds.mkdir()
@@ -130,8 +130,7 @@ def test_write_bin_refuses_bad_clouds(tmp_path):
 
 
 def test_prepare_cli_counts_and_pickles(bench_writer, tmp_path, capsys, cli_main):
-    from transloc3d.data.benchmark.layout import FolderSpec
-    from transloc3d.data.benchmark.protocol import Region, write_protocol_file
+    from transloc3d.data.benchmark.layout import FolderSpec, Region, write_protocol_file
 
     layout = DatasetLayout("mine", FolderSpec("tr", "tr.csv"), FolderSpec("te", "te.csv"))
     for k in range(3):

@@ -12,7 +12,7 @@ import pytest
 
 from tests.eval.helpers import LAYOUT, make_checkpoint, write_dataset
 from transloc3d.data.benchmark.files import load_benchmark
-from transloc3d.data.benchmark.protocol import read_classic_pickle
+from transloc3d.data.benchmark.pickles import read_classic_pickle
 
 RUNS = {"a": [(0.0, 0.0, 0), (0.0, 30.0, 1)], "b": [(1.0, 1.0, 0)]}
 

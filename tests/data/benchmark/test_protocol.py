@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from transloc3d.data.benchmark import pickles
 from transloc3d.data.benchmark import protocol as P
 from transloc3d.data.benchmark.files import load_benchmark
 
@@ -231,17 +232,17 @@ def test_cache_reused_and_invalidated(baseline_root, tmp_path, monkeypatch):
 
 def test_classic_pickles_round_trip(full_root, tmp_path):
     t = P.build_training_tuples(full_root, "refine", cache_dir=tmp_path / "c")
-    P.write_classic_training_pickle(tmp_path / "training_queries_refine.pickle", t)
-    doc = P.read_classic_pickle(tmp_path / "training_queries_refine.pickle")
+    pickles.write_classic_training_pickle(tmp_path / "training_queries_refine.pickle", t)
+    doc = pickles.read_classic_pickle(tmp_path / "training_queries_refine.pickle")
     assert len(doc) == len(t)
     assert doc[44]["query"] == "inhouse_datasets/residential_run1/pointcloud_25m_10/1000.bin"
     assert doc[44]["positives"] == [46]
     assert doc[44]["negatives"].tolist() == t.negatives(44).tolist()
     assert 44 not in doc[44]["negatives"] and 46 not in doc[44]["negatives"]
     sets = P.build_test_sets(full_root, "university", cache_dir=tmp_path / "c")
-    db_path, q_path = P.write_classic_eval_pickles(tmp_path, sets)
+    db_path, q_path = pickles.write_classic_eval_pickles(tmp_path, sets)
     assert q_path.name == "university_evaluation_query.pickle"
-    db, q = P.read_classic_pickle(db_path), P.read_classic_pickle(q_path)
+    db, q = pickles.read_classic_pickle(db_path), pickles.read_classic_pickle(q_path)
     assert len(db) == len(q) == 5
     assert db[0][1]["query"] == "inhouse_datasets/university_run1/pointcloud_25m_25/1001.bin"
     # university runs 1 and 2: query rows 10 m apart -> neighbour; run 1 and 5: 40 m -> none
@@ -259,7 +260,7 @@ def test_restricted_unpickler_refuses_code(tmp_path):
     path = tmp_path / "evil.pickle"
     path.write_bytes(pickle.dumps({0: Evil()}))
     with pytest.raises(ValueError, match=r"evil.pickle: refusing to load builtins.print"):
-        P.read_classic_pickle(path)
+        pickles.read_classic_pickle(path)
 
 
 def test_load_benchmark_sorts_runs(baseline_root):

@@ -11,6 +11,7 @@ import pytest
 from tests.recordings import KITTI_TR, pose, quaternion_xyzw, tum_lines, write_pcd
 from transloc3d.data.benchmark.files import load_benchmark, read_bin
 from transloc3d.data.lidar import formats as F
+from transloc3d.data.lidar import poses as P
 from transloc3d.data.lidar.sequence_file import read_sequence_info
 
 T0 = 1_700_000_000 * 10**9
@@ -58,9 +59,9 @@ def _argv(scans, poses, out, *extra):
 )
 def test_tum_times_in_any_unit(tmp_path, text, ns):
     (tmp_path / "t.txt").write_text(f"{text} 1 2 3 0 0 0 1\n")
-    assert F.read_poses(tmp_path / "t.txt").times_ns.tolist() == [ns]
+    assert P.read_poses(tmp_path / "t.txt").times_ns.tolist() == [ns]
     (tmp_path / "times.txt").write_text(f"{text}\n")
-    assert F.read_times(tmp_path / "times.txt").tolist() == [ns]
+    assert P.read_times(tmp_path / "times.txt").tolist() == [ns]
 
 
 @pytest.mark.parametrize(
@@ -76,7 +77,7 @@ def test_tum_times_in_any_unit(tmp_path, text, ns):
 def test_times_that_cannot_be_read_are_refused_naming_the_line(tmp_path, text, message):
     (tmp_path / "t.txt").write_text(f"# header\n0 0 0 0 0 0 0 1\n{text} 1 2 3 0 0 0 1\n")
     with pytest.raises(ValueError, match=rf"t.txt: line 3: .*{message}"):
-        F.read_poses(tmp_path / "t.txt")
+        P.read_poses(tmp_path / "t.txt")
 
 
 def test_empty_and_all_nan_scans_are_named(tmp_path, cli_main, capsys):

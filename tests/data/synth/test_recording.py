@@ -7,7 +7,8 @@ import json
 
 import numpy as np
 
-from transloc3d.data.lidar.formats import order_scans, read_pcd, read_poses
+from transloc3d.data.lidar.formats import read_pcd
+from transloc3d.data.lidar.poses import order_scans, read_poses
 from transloc3d.data.synth.recording import RECORDING_FILE, RecordingConfig, write_recording
 
 

@@ -38,10 +38,10 @@ _EXPORTS = {
     "build_test_sets": "transloc3d.data.benchmark.protocol",
     "build_training_tuples": "transloc3d.data.benchmark.protocol",
     "build_validation_sets": "transloc3d.data.benchmark.protocol",
-    "read_classic_pickle": "transloc3d.data.benchmark.protocol",
+    "read_classic_pickle": "transloc3d.data.benchmark.pickles",
     "settings_for_root": "transloc3d.data.benchmark.protocol",
-    "write_classic_eval_pickles": "transloc3d.data.benchmark.protocol",
-    "write_classic_training_pickle": "transloc3d.data.benchmark.protocol",
+    "write_classic_eval_pickles": "transloc3d.data.benchmark.pickles",
+    "write_classic_training_pickle": "transloc3d.data.benchmark.pickles",
     "SubmapDataset": "transloc3d.data.benchmark.dataset",
     "collate_clouds": "transloc3d.data.benchmark.dataset",
 }

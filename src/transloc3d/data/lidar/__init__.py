@@ -1,7 +1,8 @@
-"""Own LiDAR: scan and pose files (``formats``, ``rosbag``), sequences cut into benchmark submaps
-(``sequences``) and their sequence.json (``sequence_file``), the frame conventions of submaps
-and queries (``frames``), the preprocessing shared with the recogniser (``preprocess``) and the
-plausibility checks of poses (``plausibility``). The names below load lazily.
+"""Own LiDAR: scan files (``formats``), pose files and scan times (``poses``), bags
+(``rosbag``), sequences cut into benchmark submaps (``sequences``) and their sequence.json
+(``sequence_file``), the frame conventions of submaps and queries (``frames``), the
+preprocessing shared with the recogniser (``preprocess``) and the plausibility checks of poses
+(``plausibility``). The names below load lazily.
 """
 
 from __future__ import annotations
@@ -10,18 +11,18 @@ from transloc3d.utils.lazy import lazy_exports
 
 _EXPORTS = {
     "EmptyScanError": "transloc3d.data.lidar.formats",
-    "PoseFile": "transloc3d.data.lidar.formats",
-    "order_scans": "transloc3d.data.lidar.formats",
-    "pose_from_values": "transloc3d.data.lidar.formats",
-    "poses_at": "transloc3d.data.lidar.formats",
-    "quaternion_poses": "transloc3d.data.lidar.formats",
-    "read_kitti_calib": "transloc3d.data.lidar.formats",
+    "PoseFile": "transloc3d.data.lidar.poses",
+    "order_scans": "transloc3d.data.lidar.poses",
+    "pose_from_values": "transloc3d.data.lidar.poses",
+    "poses_at": "transloc3d.data.lidar.poses",
+    "quaternion_poses": "transloc3d.data.lidar.poses",
+    "read_kitti_calib": "transloc3d.data.lidar.poses",
     "read_kitti_scan": "transloc3d.data.lidar.formats",
     "read_pcd": "transloc3d.data.lidar.formats",
     "read_ply": "transloc3d.data.lidar.formats",
-    "read_poses": "transloc3d.data.lidar.formats",
-    "read_times": "transloc3d.data.lidar.formats",
-    "time_to_ns": "transloc3d.data.lidar.formats",
+    "read_poses": "transloc3d.data.lidar.poses",
+    "read_times": "transloc3d.data.lidar.poses",
+    "time_to_ns": "transloc3d.data.lidar.poses",
     "BagScans": "transloc3d.data.lidar.rosbag",
     "read_bag_poses": "transloc3d.data.lidar.rosbag",
     "FRAMES": "transloc3d.data.lidar.frames",

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from transloc3d.data.lidar.formats import keep_returns, quaternion_poses
+from transloc3d.data.lidar.formats import keep_returns
+from transloc3d.data.lidar.poses import quaternion_poses
 from transloc3d.errors import InputError, MissingFileError
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"

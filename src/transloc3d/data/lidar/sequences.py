@@ -24,16 +24,7 @@ import numpy as np
 
 from transloc3d.data.benchmark.files import write_bin, write_locations_csv
 from transloc3d.data.benchmark.layout import PROTOCOL_FILE, DatasetLayout, FolderSpec
-from transloc3d.data.lidar.formats import (
-    SCAN_READERS,
-    EmptyScanError,
-    order_scans,
-    pose_from_values,
-    poses_at,
-    read_kitti_calib,
-    read_poses,
-    read_times,
-)
+from transloc3d.data.lidar.formats import SCAN_READERS, EmptyScanError
 from transloc3d.data.lidar.frames import (
     SENSOR,
     describe_frame,
@@ -46,6 +37,14 @@ from transloc3d.data.lidar.plausibility import (
     check_scans,
     check_speed,
     sample_scans,
+)
+from transloc3d.data.lidar.poses import (
+    order_scans,
+    pose_from_values,
+    poses_at,
+    read_kitti_calib,
+    read_poses,
+    read_times,
 )
 from transloc3d.data.lidar.preprocess import (
     EmptySubmapError,
@@ -480,7 +479,7 @@ def _check_dataset(
     out: Path, dataset: str, cfg: SequenceConfig, layout: DatasetLayout
 ) -> SequenceInfo:
     """The dataset's sequence.json (or a new one); refuses to mix cuts or preprocessing."""
-    from transloc3d.data.benchmark.protocol import dataset_protocol
+    from transloc3d.data.benchmark.layout import dataset_protocol
 
     ds = out / dataset
     if (ds / PROTOCOL_FILE).is_file():
@@ -532,7 +531,7 @@ def prepare_sequence(
     preprocessing parameters, per-run provenance) and a protocol.json whose test set has every
     run of the dataset as database and queries (the whole area). ``load_options``: topic,
     odom_topic, extrinsic, pose_tolerance (see ``load_sequence``)."""
-    from transloc3d.data.benchmark.protocol import write_protocol_file
+    from transloc3d.data.benchmark.layout import write_protocol_file
 
     cfg = cfg or SequenceConfig()
     path_component(run, "--run")

@@ -22,8 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from transloc3d.data.benchmark.files import write_bin, write_locations_csv
-from transloc3d.data.benchmark.layout import OXFORD_LAYOUT, PROTOCOL_FILE, DatasetLayout
-from transloc3d.data.benchmark.protocol import ALL_BUT_LAST, Region, write_protocol_file
+from transloc3d.data.benchmark.layout import (
+    ALL_BUT_LAST,
+    OXFORD_LAYOUT,
+    PROTOCOL_FILE,
+    DatasetLayout,
+    Region,
+    write_protocol_file,
+)
 from transloc3d.data.synth.city import LANE, CityConfig, build_city, densify_route, run_world
 from transloc3d.data.synth.sensor import Scene, SensorConfig, cast_chunk
 from transloc3d.errors import InputError, MissingFileError

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from transloc3d.data.benchmark.files import load_benchmark, read_bin
-from transloc3d.data.benchmark.protocol import dataset_protocol
+from transloc3d.data.benchmark.layout import dataset_protocol
 from transloc3d.data.synth.city import build_city
 from transloc3d.data.synth.generate import load_synth_config
 from transloc3d.utils.io import atomic_path
