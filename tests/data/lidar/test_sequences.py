@@ -58,6 +58,14 @@ def _write_pcd(path, pts, encoding="binary"):
     PointCloud.from_xyz_points(pts.astype(np.float32)).save(path, encoding=Encoding(encoding))
 
 
+def _pcd_scans(folder, count):
+    """``folder`` made and filled with the scans ``0.pcd`` .. ``{count - 1}.pcd`` (``_scan(k)``)."""
+    folder.mkdir()
+    for k in range(count):
+        _write_pcd(folder / f"{k}.pcd", _scan(k))
+    return folder
+
+
 def _pose_line(m):
     return " ".join(f"{v:.12g}" for v in m[:3].ravel())
 
@@ -81,11 +89,8 @@ def _argv(fmt, scans, poses, out, run, *extra):
 
 def test_unpadded_names_each_scan_at_its_own_pose(tmp_path, cli_main):
     """0.pcd .. 11.pcd with a pose per line: 10.pcd is the 11th scan, not the 3rd."""
-    seq = tmp_path / "seq"
-    seq.mkdir()
+    seq = _pcd_scans(tmp_path / "seq", 12)
     poses = [_pose(10.0 * k, 0.5 * k * k, 5.0 * k) for k in range(12)]
-    for k in range(12):
-        _write_pcd(seq / f"{k}.pcd", _scan(k))
     (tmp_path / "poses.txt").write_text("\n".join(_pose_line(m) for m in poses) + "\n")
     out = tmp_path / "bench"
     argv = _argv("pcd", seq, tmp_path / "poses.txt", out, "r0", "--single-scan", "--spacing", "1")
@@ -156,10 +161,7 @@ def test_timestamp_names_matched_to_tum_poses_by_time(tmp_path, cli_main, capsys
         assert np.allclose(clouds[k - 1], _expected_submap(k, pose_at(scan_ns[k])), atol=1e-9)
     _prepare_accepts(cli_main, out)
     # Index names cannot be matched to TUM times, and the counts differ: refused.
-    idx = tmp_path / "idx"
-    idx.mkdir()
-    for k in range(3):
-        _write_pcd(idx / f"{k}.pcd", _scan(k))
+    idx = _pcd_scans(tmp_path / "idx", 3)
     assert cli_main(_argv("pcd", idx, tmp_path / "tum.txt", tmp_path / "other", "r1")) == 2
     assert "31 poses for 3 scans" in capsys.readouterr().err
 
@@ -212,10 +214,7 @@ def test_kitti_needs_calib_and_then_travels_in_the_ground_plane(tmp_path, cli_ma
         assert np.allclose(clouds[k], _expected_submap(k, velo[k]), atol=1e-6)
     _prepare_accepts(cli_main, out)
     # 12 values a line given as LiDAR poses of .pcd scans, but really camera poses: refused.
-    pcd = tmp_path / "pcd"
-    pcd.mkdir()
-    for k in range(3):
-        _write_pcd(pcd / f"{k}.pcd", _scan(k))
+    pcd = _pcd_scans(tmp_path / "pcd", 3)
     assert cli_main(_argv("pcd", pcd, seq / "poses.txt", tmp_path / "other", "p0")) == 2
     assert "a plane tilted 90 degrees from the x-y plane" in capsys.readouterr().err
     # Straight ahead, the camera poses have no plane, but climb 8 m along z and none in x-y.
@@ -284,11 +283,8 @@ def test_kitti_windows(tmp_path, cli_main):
 
 
 def test_other_preprocessing_in_the_same_dataset_is_refused(tmp_path, cli_main, capsys):
-    seq = tmp_path / "seq"
-    seq.mkdir()
+    seq = _pcd_scans(tmp_path / "seq", 3)
     poses = [_pose(10.0 * k, 0) for k in range(3)]
-    for k in range(3):
-        _write_pcd(seq / f"{k}.pcd", _scan(k))
     (tmp_path / "poses.txt").write_text("\n".join(_pose_line(m) for m in poses) + "\n")
     out = tmp_path / "bench"
     argv = _argv("pcd", seq, tmp_path / "poses.txt", out, "a", "--single-scan")
@@ -307,10 +303,7 @@ def test_other_preprocessing_in_the_same_dataset_is_refused(tmp_path, cli_main, 
 def test_each_scan_written_once_at_any_spacing(tmp_path, cli_main, mode, spacing):
     """Scans 10 m apart: a finer spacing than the scans must not write a scan twice (the CSV
     would repeat timestamps, which prepare refuses)."""
-    seq = tmp_path / "seq"
-    seq.mkdir()
-    for k in range(6):
-        _write_pcd(seq / f"{k}.pcd", _scan(k))
+    seq = _pcd_scans(tmp_path / "seq", 6)
     poses = [_pose(10.0 * k, 0) for k in range(6)]
     (tmp_path / "poses.txt").write_text("\n".join(_pose_line(m) for m in poses) + "\n")
     out = tmp_path / "bench"
